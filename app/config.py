@@ -1,0 +1,622 @@
+"""Typed, frozen, validated configuration: vehicle, camera, shield, planner, world, missions.
+
+Everything a user may tune lives here, with its unit in its name, and is validated
+once, at load. YAML is read with line tracking so that every error names the file,
+the line and the field::
+
+    depthpilot: missions/obstacle_field.yaml:14 planner.t_h_s: must be > t_safety_s
+
+Frames: the application's world frame F_W has x toward the goal plane, y left, z up
+(thesis frame). Body frame F_B: x forward, y left, z up.
+
+The model defaults are the LoboDrone v2.0 of the thesis; ``config/vehicle.yaml``
+restates them with their sources (a test keeps the two equal).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from app.errors import ConfigError
+
+__all__ = [
+    "CameraConfig",
+    "ShieldConfig",
+    "VehicleConfig",
+    "LqrConfig",
+    "LimitsConfig",
+    "EscapeConfig",
+    "ApfConfig",
+    "PlannerConfig",
+    "PlannerKind",
+    "BoxSpec",
+    "CylinderSpec",
+    "GateSpec",
+    "RandomFieldSpec",
+    "WorldConfig",
+    "FigureEightMission",
+    "SquareGatesMission",
+    "ObstacleFieldMission",
+    "MissionConfig",
+    "load_yaml",
+    "load_mission",
+    "load_vehicle",
+    "load_world",
+    "check_file",
+]
+
+Vec3 = tuple[float, float, float]
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _Model(BaseModel):
+    """Frozen, unknown keys rejected, NaN/inf rejected."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+# --------------------------------------------------------------------------- vehicle
+
+
+class CameraConfig(_Model):
+    """Forward-facing depth camera (defaults: ZED mini / RealSense-like depth stream).
+
+    The optical frame F_C follows the computer-vision convention: z along the optical
+    axis, x right, y down in the image.
+    """
+
+    width_px: Annotated[int, Field(ge=16, le=4096)] = 640
+    height_px: Annotated[int, Field(ge=16, le=4096)] = 360
+    hfov_deg: Annotated[float, Field(gt=10, lt=170)] = 90.0
+    min_range_m: PosFloat = 0.1
+    max_range_m: PosFloat = 12.0
+    rate_hz: PosFloat = 30.0
+    # camera origin in the body frame F_B (x forward, y left, z up), metres
+    mount_p_B_m: Vec3 = (0.08, 0.0, 0.02)
+    # positive pitches the optical axis up, about the body's y axis
+    mount_pitch_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
+    # stereo-like noise: sigma_z = noise_k_per_m * z^2 (disparity error / (f * baseline))
+    noise_k_per_m: NonNegFloat = 0.01
+    # fraction of pixels returned invalid (stereo holes), simulator only
+    hole_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.01
+    # capture-to-publish latency, simulator only
+    latency_s: NonNegFloat = 0.03
+
+    @property
+    def fx_px(self) -> float:
+        """Focal length in pixels; square pixels, so fy_px == fx_px."""
+        return (self.width_px / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def cx_px(self) -> float:
+        return (self.width_px - 1) / 2.0
+
+    @property
+    def cy_px(self) -> float:
+        return (self.height_px - 1) / 2.0
+
+    @model_validator(mode="after")
+    def _range(self) -> "CameraConfig":
+        if self.max_range_m <= self.min_range_m:
+            raise ValueError("max_range_m: must be > min_range_m")
+        return self
+
+
+class ShieldConfig(_Model):
+    """The square shield s(q) of thesis section 3.2.
+
+    A square in the y-z plane of F_W at x = q_x + psi_x_m, half sizes psi_y_m (y)
+    and psi_z_m (z): the vehicle plus a margin.
+    """
+
+    psi_x_m: PosFloat = 0.25
+    psi_y_m: PosFloat = 0.35
+    psi_z_m: PosFloat = 0.25
+
+
+class VehicleConfig(_Model):
+    """LoboDrone v2.0: QAV250 frame, about 0.9 kg, ZED mini facing forward."""
+
+    name: str = "LoboDrone v2.0"
+    mass_kg: PosFloat = 0.9
+    arm_length_m: PosFloat = 0.125
+    inertia_kg_m2: tuple[PosFloat, PosFloat, PosFloat] = (0.0035, 0.0035, 0.0060)
+    # total thrust at full throttle; MPC_THR_HOVER 0.5 means twice the weight
+    max_thrust_n: PosFloat = 17.66
+    # rotor drag torque / thrust ratio (yaw moment per newton), metres
+    drag_torque_coeff_m: PosFloat = 0.016
+    # radius of the sphere used by the simulator's truth collision detection
+    body_radius_m: PosFloat = 0.17
+    camera: CameraConfig = CameraConfig()
+    shield: ShieldConfig = ShieldConfig()
+
+
+# --------------------------------------------------------------------------- planner
+
+
+class PlannerKind(str, Enum):
+    HYBRID = "hybrid"
+    APF = "apf"
+
+
+class LqrConfig(_Model):
+    """Weights of the two LQR laws (thesis section 4.1): Q shared, R per mode."""
+
+    q_diag: tuple[PosFloat, PosFloat, PosFloat, PosFloat, PosFloat, PosFloat] = (
+        1.0,
+        0.1,
+        1.0,
+        0.1,
+        1.0,
+        0.1,
+    )
+    r_goal: PosFloat = 3.0
+    r_escape: PosFloat = 0.1
+
+
+class LimitsConfig(_Model):
+    """Limits applied inside the rollouts (and by the simulated autopilot)."""
+
+    v_max_m_s: PosFloat = 1.5
+    a_max_m_s2: PosFloat = 2.0
+    v_z_max_m_s: PosFloat = 1.0
+
+
+class EscapeConfig(_Model):
+    """Escape-point search (thesis section 3.3)."""
+
+    directions: Literal[4, 8] = 4
+    step_m: PosFloat = 0.25  # d_l
+    reach_m: PosFloat = 3.0
+    plane_ahead_m: NonNegFloat = 0.3
+
+
+class ApfConfig(_Model):
+    """Artificial potential field baseline (thesis section 5.5)."""
+
+    zeta: PosFloat = 1.0  # attractive gain
+    eta: PosFloat = 1.0  # repulsive gain
+    rho_0_m: PosFloat = 2.0  # influence distance
+    waypoint_rate_hz: PosFloat = 2.0
+    step_m: PosFloat = 0.5
+
+
+class PlannerConfig(_Model):
+    """Receding-horizon planner settings (thesis chapter 4).
+
+    T_s: setpoint period; PX4 offboard wants >= 2 Hz and flies best with 20 Hz or
+    more, we stream at 50 Hz. T_h: the patch kept; T_safety: the extra checked tail
+    in which the vehicle can still brake, which must be < T_h.
+    """
+
+    kind: PlannerKind = PlannerKind.HYBRID
+    t_s_s: Annotated[float, Field(gt=0, le=0.5)] = 0.02
+    t_h_s: PosFloat = 1.0
+    t_safety_s: PosFloat = 0.6
+    lqr: LqrConfig = LqrConfig()
+    limits: LimitsConfig = LimitsConfig()
+    escape: EscapeConfig = EscapeConfig()
+    apf: ApfConfig = ApfConfig()
+    goal_tolerance_m: PosFloat = 0.3
+    stop_speed_m_s: PosFloat = 0.2
+    stuck_timeout_s: PosFloat = 8.0
+
+    @model_validator(mode="after")
+    def _horizons(self) -> "PlannerConfig":
+        if self.t_safety_s >= self.t_h_s:
+            raise ValueError("t_safety_s: must be < t_h_s")
+        if self.t_h_s < 2 * self.t_s_s:
+            raise ValueError("t_h_s: must be >= 2 * t_s_s")
+        return self
+
+
+# --------------------------------------------------------------------------- world
+
+
+class BoxSpec(_Model):
+    kind: Literal["box"] = "box"
+    center_W_m: Vec3
+    size_m: tuple[PosFloat, PosFloat, PosFloat]
+
+
+class CylinderSpec(_Model):
+    """A vertical cylinder standing on z = base_z_m."""
+
+    kind: Literal["cylinder"] = "cylinder"
+    center_xy_W_m: tuple[FiniteFloat, FiniteFloat]
+    radius_m: PosFloat
+    height_m: PosFloat
+    base_z_m: FiniteFloat = 0.0
+
+
+class GateSpec(_Model):
+    """A square gate: a frame of given inner size and frame width, normal along x at yaw 0."""
+
+    kind: Literal["gate"] = "gate"
+    center_W_m: Vec3
+    yaw_deg: FiniteFloat = 0.0
+    inner_size_m: PosFloat = 1.0
+    frame_width_m: PosFloat = 0.1
+    depth_m: PosFloat = 0.05
+    # a gate frame stands on two posts down to the ground
+    posts: bool = True
+
+
+class RandomFieldSpec(_Model):
+    """A seeded random obstacle field."""
+
+    seed: int = 0
+    count: Annotated[int, Field(ge=0, le=10000)] | None = None
+    density_per_m2: NonNegFloat | None = None
+    kinds: tuple[Literal["box", "cylinder"], ...] = ("cylinder",)
+    radius_range_m: tuple[PosFloat, PosFloat] = (0.2, 0.5)
+    height_range_m: tuple[PosFloat, PosFloat] = (3.0, 5.0)
+    region_min_W_m: tuple[FiniteFloat, FiniteFloat] = (3.0, -5.0)
+    region_max_W_m: tuple[FiniteFloat, FiniteFloat] = (17.0, 5.0)
+    clear_radius_m: NonNegFloat = 1.5
+
+    @model_validator(mode="after")
+    def _check(self) -> "RandomFieldSpec":
+        if (self.count is None) == (self.density_per_m2 is None):
+            raise ValueError("give exactly one of count and density_per_m2")
+        for name in ("radius_range_m", "height_range_m"):
+            lo, hi = getattr(self, name)
+            if hi < lo:
+                raise ValueError(f"{name}: max must be >= min")
+        if any(b <= a for a, b in zip(self.region_min_W_m, self.region_max_W_m)):
+            raise ValueError("region_max_W_m: must be > region_min_W_m in x and y")
+        return self
+
+
+Obstacle = Annotated[Union[BoxSpec, CylinderSpec, GateSpec], Field(discriminator="kind")]
+
+
+class WorldConfig(_Model):
+    """Obstacles, gates, the ground (z = 0) and bounds of the simulated world."""
+
+    obstacles: tuple[Obstacle, ...] = ()
+    random_fields: tuple[RandomFieldSpec, ...] = ()
+    bounds_min_W_m: Vec3 = (-50.0, -50.0, 0.0)
+    bounds_max_W_m: Vec3 = (50.0, 50.0, 20.0)
+
+
+# --------------------------------------------------------------------------- missions
+
+
+class _MissionBase(_Model):
+    name: str | None = None
+    vehicle: VehicleConfig = VehicleConfig()
+    planner: PlannerConfig = PlannerConfig()
+    world: WorldConfig = WorldConfig()
+    takeoff_altitude_m: Annotated[float, Field(gt=0.3, le=100)] = 2.5
+    timeout_s: PosFloat = 120.0
+    # geofence in F_W; no setpoint outside it is ever sent
+    geofence_min_W_m: Vec3 = (-50.0, -50.0, 0.0)
+    geofence_max_W_m: Vec3 = (50.0, 50.0, 20.0)
+
+    @model_validator(mode="after")
+    def _fence(self) -> "_MissionBase":
+        if any(b <= a for a, b in zip(self.geofence_min_W_m, self.geofence_max_W_m)):
+            raise ValueError("geofence_max_W_m: must be > geofence_min_W_m on every axis")
+        return self
+
+
+class FigureEightMission(_MissionBase):
+    """Track a Lissajous figure eight (thesis section 5.1)."""
+
+    mission: Literal["figure_eight"]
+    center_W_m: Vec3 = (0.0, 0.0, 2.5)
+    size_x_m: PosFloat = 6.0  # full extent along x
+    size_y_m: PosFloat = 3.0  # full extent along y
+    period_s: PosFloat = 17.8
+    laps: Annotated[int, Field(ge=1, le=100)] = 1
+    # compensate the autopilot's closed-loop lag so the flown path follows the reference
+    lag_compensation: bool = True
+    hover_before_s: NonNegFloat = 3.0
+
+
+class GateEntry(_Model):
+    """A gate as the mission believes it is (the world holds where it really is)."""
+
+    center_W_m: Vec3
+    yaw_deg: FiniteFloat = 0.0
+    inner_size_m: PosFloat = 1.0
+    position_uncertainty_m: NonNegFloat = 0.5
+    yaw_uncertainty_deg: NonNegFloat = 15.0
+
+
+class SquareGatesMission(_MissionBase):
+    """Fly through square gates found in depth (thesis section 5.2)."""
+
+    mission: Literal["square_gates"]
+    gates: tuple[GateEntry, ...] = Field(min_length=1)
+    view_distance_m: PosFloat = 3.0
+    align_tolerance_px: PosFloat = 12.0  # Delta
+    align_gain_m_s_per_px: PosFloat = 0.004  # image-space P-control
+    pass_speed_m_s: PosFloat = 1.0
+    pass_beyond_m: PosFloat = 1.0
+    depth_window_m: PosFloat = 1.5  # threshold: expected gate range +- this
+
+
+class ObstacleFieldMission(_MissionBase):
+    """Cross an obstacle field to the goal plane x = goal_x_m (thesis 5.3, 5.4)."""
+
+    mission: Literal["obstacle_field"]
+    start_W_m: Vec3 = (0.0, 0.0, 1.5)
+    goal_x_m: FiniteFloat = 20.0
+    goal_y_m: FiniteFloat = 0.0
+    cruise_altitude_m: PosFloat = 1.5
+
+    @model_validator(mode="after")
+    def _goal(self) -> "ObstacleFieldMission":
+        if self.goal_x_m <= self.start_W_m[0]:
+            raise ValueError("goal_x_m: must be ahead of start_W_m (larger x)")
+        return self
+
+
+MissionConfig = Annotated[
+    Union[FigureEightMission, SquareGatesMission, ObstacleFieldMission],
+    Field(discriminator="mission"),
+]
+
+
+# --------------------------------------------------------------------------- loading
+
+
+class _LineMap:
+    """Maps a path of keys/indices in a YAML document to its 1-based line."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.lines: dict[tuple[Any, ...], int] = {}
+        self.sources: dict[tuple[Any, ...], "_LineMap"] = {}
+
+    def walk(self, node: yaml.Node, prefix: tuple[Any, ...] = ()) -> None:
+        self.lines.setdefault(prefix, node.start_mark.line + 1)
+        if isinstance(node, yaml.MappingNode):
+            for key, value in node.value:
+                k = key.value if isinstance(key, yaml.ScalarNode) else str(key.value)
+                self.lines[prefix + (k,)] = key.start_mark.line + 1
+                self.walk(value, prefix + (k,))
+                self.lines[prefix + (k,)] = key.start_mark.line + 1
+        elif isinstance(node, yaml.SequenceNode):
+            for i, item in enumerate(node.value):
+                self.walk(item, prefix + (i,))
+
+    def locate(self, loc: tuple[Any, ...]) -> tuple[str, int | None]:
+        """The file and line of the deepest known prefix of ``loc``."""
+        for n in range(len(loc), -1, -1):
+            key = tuple(loc[:n])
+            if key in self.sources:
+                sub = self.sources[key]
+                return sub.locate(tuple(loc[n:]))
+            if key in self.lines:
+                # an included file: the line of the key, unless the include says more
+                return self.path, self.lines[key]
+        return self.path, None
+
+
+def _read_text(path: Path) -> str:
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError("no such file", str(path)) from None
+    except IsADirectoryError:
+        raise ConfigError("is a directory, not a YAML file", str(path)) from None
+    except OSError as err:
+        raise ConfigError(f"cannot read: {err.strerror}", str(path)) from None
+    if b"\x00" in raw:
+        raise ConfigError("binary file, not YAML", str(path))
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"not UTF-8 text (byte {err.start})", str(path)) from None
+
+
+def load_yaml(path: str | Path) -> tuple[Any, _LineMap]:
+    """Parse a YAML file; return the data and its line map.
+
+    Raises
+    ------
+    ConfigError
+        Unreadable, binary, empty or malformed file.
+    """
+    path = Path(path)
+    text = _read_text(path)
+    lines = _LineMap(str(path))
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as err:
+        mark = err.problem_mark or err.context_mark
+        line = mark.line + 1 if mark is not None else None
+        problem = err.problem or err.context or "malformed YAML"
+        raise ConfigError(f"invalid YAML: {problem}", str(path), line) from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f"invalid YAML: {err}", str(path)) from None
+    except RecursionError:
+        raise ConfigError("invalid YAML: nested too deeply", str(path)) from None
+    if node is None or data is None:
+        raise ConfigError("file is empty", str(path), 1)
+    lines.walk(node)
+    return data, lines
+
+
+def _format_loc(loc: tuple[Any, ...]) -> str:
+    parts: list[str] = []
+    for item in loc:
+        if isinstance(item, int):
+            parts.append(f"[{item}]")
+        else:
+            parts.append(("." if parts else "") + str(item))
+    return "".join(parts)
+
+
+def _clean_loc(loc: tuple[Any, ...], data: Any) -> tuple[Any, ...]:
+    """Drop pydantic's union tags (``'obstacle_field'``, ``'box'``) that are not keys."""
+    out: list[Any] = []
+    cur = data
+    for item in loc:
+        if isinstance(cur, dict) and item in cur:
+            out.append(item)
+            cur = cur[item]
+        elif isinstance(cur, list) and isinstance(item, int) and 0 <= item < len(cur):
+            out.append(item)
+            cur = cur[item]
+        elif isinstance(item, str) and isinstance(cur, dict) and item in (
+            "function-after",
+            "function-before",
+        ):
+            continue
+        elif isinstance(cur, dict) and isinstance(item, str) and "[" not in item:
+            # a key that is missing (required field) or a union tag: keep only if it
+            # is a plausible field name and not a tag equal to the discriminator value
+            if item in {cur.get("mission"), cur.get("kind")}:
+                continue
+            out.append(item)
+            cur = None
+        else:
+            continue
+    return tuple(out)
+
+
+def _message(err: dict[str, Any]) -> str:
+    kind = err.get("type", "")
+    msg = str(err.get("msg", "invalid"))
+    if kind == "extra_forbidden":
+        return "unknown key"
+    if kind == "missing":
+        return "required field is missing"
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, ") :]
+    if kind == "union_tag_invalid":
+        ctx = err.get("ctx", {})
+        return f"must be one of {ctx.get('expected_tags', '?')}"
+    if kind == "union_tag_not_found":
+        ctx = err.get("ctx", {})
+        return f"missing the key {ctx.get('discriminator', '?')!s}"
+    return msg[0].lower() + msg[1:] if msg else "invalid"
+
+
+def _validate(model: Any, data: Any, lines: _LineMap) -> Any:
+    from pydantic import TypeAdapter
+
+    try:
+        return TypeAdapter(model).validate_python(data)
+    except ValidationError as exc:
+        errors = exc.errors(include_url=False)
+        first = errors[0]
+        loc = _clean_loc(tuple(first.get("loc", ())), data)
+        message = _message(first)
+        # model validators name their field as "field_name: message"
+        named = re.match(r"^([a-z_][a-zA-Z0-9_]*): (.*)$", message)
+        if named and first.get("type") == "value_error":
+            loc = loc + (named.group(1),)
+            message = named.group(2)
+        path, line = lines.locate(loc)
+        field = _format_loc(loc) or None
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise ConfigError(message + more, path, line, field) from None
+
+
+def _resolve_includes(data: Any, lines: _LineMap, base: Path) -> Any:
+    """Replace ``vehicle: FILE`` and ``world: FILE`` strings by the files' contents."""
+    if not isinstance(data, dict):
+        return data
+    out = dict(data)
+    for key in ("vehicle", "world"):
+        value = out.get(key)
+        if isinstance(value, str):
+            sub_path = (base / value).resolve() if not Path(value).is_absolute() else Path(value)
+            if not sub_path.exists():
+                raise ConfigError(
+                    f"included file {value!r} not found", lines.path, lines.lines.get((key,)), key
+                )
+            sub_data, sub_lines = load_yaml(sub_path)
+            if key == "vehicle" and isinstance(sub_data, dict) and "vehicle" in sub_data:
+                sub_data = sub_data["vehicle"]
+                sub_lines = _shift(sub_lines, ("vehicle",))
+            out[key] = sub_data
+            lines.sources[(key,)] = sub_lines
+    return out
+
+
+def _shift(lines: _LineMap, prefix: tuple[Any, ...]) -> _LineMap:
+    shifted = _LineMap(lines.path)
+    n = len(prefix)
+    for key, line in lines.lines.items():
+        if key[:n] == prefix:
+            shifted.lines[key[n:]] = line
+    return shifted
+
+
+def load_mission(path: str | Path) -> FigureEightMission | SquareGatesMission | ObstacleFieldMission:
+    """Load and validate a mission YAML (``mission: figure_eight | square_gates | obstacle_field``).
+
+    ``vehicle:`` and ``world:`` may be given inline or as a path relative to the file.
+    """
+    path = Path(path)
+    data, lines = load_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigError("a mission file must be a mapping of keys", str(path), 1)
+    if "mission" not in data:
+        raise ConfigError(
+            "missing the key 'mission' (figure_eight, square_gates or obstacle_field)",
+            str(path),
+            1,
+            "mission",
+        )
+    data = _resolve_includes(data, lines, path.parent)
+    return _validate(MissionConfig, data, lines)
+
+
+def load_vehicle(path: str | Path) -> VehicleConfig:
+    """Load a vehicle file: the keys of :class:`VehicleConfig`, under ``vehicle:``."""
+    path = Path(path)
+    data, lines = load_yaml(path)
+    if not isinstance(data, dict) or "vehicle" not in data:
+        raise ConfigError("a vehicle file has a top-level key 'vehicle'", str(path), 1)
+    return _validate(VehicleConfig, data["vehicle"], _shift(lines, ("vehicle",)))
+
+
+def load_world(path: str | Path) -> WorldConfig:
+    """Load a world file: the keys of :class:`WorldConfig` at the top level."""
+    path = Path(path)
+    data, lines = load_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigError("a world file must be a mapping of keys", str(path), 1)
+    return _validate(WorldConfig, data, lines)
+
+
+def check_file(path: str | Path) -> str:
+    """Validate a mission, vehicle or world file; return a one-line description.
+
+    The kind is told by its top-level keys: ``mission`` (mission), ``vehicle``
+    (vehicle file), otherwise a world.
+    """
+    path = Path(path)
+    data, _ = load_yaml(path)
+    if isinstance(data, dict) and "mission" in data:
+        m = load_mission(path)
+        return f"{path}: ok (mission {m.mission}, planner {m.planner.kind.value})"
+    if isinstance(data, dict) and "vehicle" in data:
+        v = load_vehicle(path)
+        return f"{path}: ok (vehicle {v.name})"
+    if isinstance(data, dict) and ({"obstacles", "random_fields", "bounds_min_W_m", "bounds_max_W_m"} & set(data)):
+        w = load_world(path)
+        return f"{path}: ok (world, {len(w.obstacles)} obstacles, {len(w.random_fields)} random fields)"
+    raise ConfigError(
+        "not a depthpilot file: expected a top-level 'mission', 'vehicle' or world keys"
+        " ('obstacles', 'random_fields')",
+        str(path),
+        1,
+    )
