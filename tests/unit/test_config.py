@@ -1,0 +1,103 @@
+"""Config loading: typed models, defaults equal to config/vehicle.yaml, file:line errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from app.cli import main
+from app.config import (
+    PlannerConfig,
+    VehicleConfig,
+    check_file,
+    load_mission,
+    load_vehicle,
+)
+from app.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def write(tmp_path: Path, text: str, name: str = "m.yaml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_vehicle_yaml_restates_the_built_in_defaults() -> None:
+    assert load_vehicle(ROOT / "config" / "vehicle.yaml") == VehicleConfig()
+
+
+def test_camera_default_is_a_90_degree_640x360_stream() -> None:
+    cam = VehicleConfig().camera
+    assert (cam.width_px, cam.height_px) == (640, 360)
+    assert cam.fx_px == pytest.approx(320.0)
+    assert (cam.min_range_m, cam.max_range_m) == (0.1, 12.0)
+
+
+@pytest.mark.parametrize(
+    "text, line, field, message",
+    [
+        ("mission: obstacle_field\nplanner:\n  t_h_s: 0.5\n  t_safety_s: 0.6\n", 4, "planner.t_safety_s", "must be < t_h_s"),
+        ("mission: obstacle_field\nplanner:\n  t_h_s: 1.5\n  foo: 1\n", 4, "planner.foo", "unknown key"),
+        ("mission: obstacle_field\ngoal_x_m: -3\n", 2, "goal_x_m", "must be ahead"),
+        ("mission: figure_eight\nvehicle:\n  camera:\n    width_px: -3\n", 4, "vehicle.camera.width_px", "greater than or equal"),
+        ("mission: square_gates\ngates:\n  - center_W_m: [1, 2, x]\n", 3, "gates[0].center_W_m[2]", "valid number"),
+        ("mission: figure_eight\nperiod_s: .nan\n", 2, "period_s", ""),
+        ("mission: figure_eight\nlaps: 2.5\n", 2, "laps", ""),
+    ],
+)
+def test_bad_values_name_file_line_and_field(tmp_path, text, line, field, message) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_mission(path)
+    err = info.value
+    assert err.path == str(path)
+    assert err.line == line
+    assert err.field == field
+    assert message in err.message
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"", "empty"),
+        (b"\x00\x01\x02binary", "binary"),
+        (b"mission: [\n", "invalid YAML"),
+        (b"\xff\xfe\xfa", "UTF-8"),
+        (b"- a\n- b\n", "mapping"),
+        (b"planner: {}\n", "mission"),
+    ],
+)
+def test_unusable_files_get_one_clear_error(tmp_path, content, message) -> None:
+    p = tmp_path / "m.yaml"
+    p.write_bytes(content)
+    with pytest.raises(ConfigError, match=message):
+        load_mission(p)
+
+
+def test_check_command_prints_one_line_and_exits_2(tmp_path, capsys) -> None:
+    p = write(tmp_path, "mission: obstacle_field\nplanner:\n  t_h_s: 0.5\n  t_safety_s: 0.6\n")
+    assert main(["check", str(p)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"depthpilot: {p}:4 planner.t_safety_s: must be < t_h_s"]
+
+
+def test_included_vehicle_file_errors_name_the_included_file(tmp_path) -> None:
+    write(tmp_path, "vehicle:\n  mass_kg: -1\n", "v.yaml")
+    m = write(tmp_path, "mission: figure_eight\nvehicle: v.yaml\n")
+    with pytest.raises(ConfigError) as info:
+        load_mission(m)
+    assert info.value.path.endswith("v.yaml")
+    assert info.value.line == 2
+
+
+def test_models_are_frozen() -> None:
+    cfg = PlannerConfig()
+    with pytest.raises(Exception):
+        cfg.t_h_s = 3.0  # type: ignore[misc]
+
+
+def test_check_accepts_the_shipped_vehicle_file() -> None:
+    assert "ok" in check_file(ROOT / "config" / "vehicle.yaml")
