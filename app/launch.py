@@ -1,0 +1,257 @@
+"""``depthpilot run``: load a mission, start the simulator when asked, fly, report.
+
+With no ``--connect`` the built-in simulator (fake PX4 + depth camera, :mod:`app.sim`)
+is started as its own process on free loopback ports and the mission is flown
+through the real MAVSDK path against it, exactly as against PX4 SITL. The runtime
+(:mod:`app.runtime`) never imports the simulator: this module starts the process
+and hands the runtime the URLs.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as _dt
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, TextIO
+
+from app.config import load_mission, load_world
+from app.errors import DepthpilotError, UsageError
+
+__all__ = ["RunArgs", "run_command", "SimProcess", "free_port"]
+
+READY_PREFIX = "depthpilot-sim ready "
+
+
+@dataclass(frozen=True)
+class RunArgs:
+    mission: str
+    connect: str | None = None
+    depth: str | None = None
+    world: str | None = None
+    log_dir: str | None = None
+    record: bool = False
+    json: bool = False
+    sim_args: tuple[str, ...] = ()
+    boot_delay_s: float | None = None
+
+
+def free_port(kind: int = socket.SOCK_DGRAM) -> int:
+    """A port that is free on 127.0.0.1 right now (UDP by default, else TCP)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class SimProcess:
+    """The built-in simulator as a child process on free loopback ports.
+
+    Parameters
+    ----------
+    scenario_path : str
+        A mission or world YAML the simulator loads its world (and spawn point) from.
+    status_path : Path
+        Where the simulator writes its JSON status (collisions, clearance).
+    extra_args : sequence of str
+        More ``depthpilot sim`` arguments (faults, parameters).
+    """
+
+    def __init__(
+        self,
+        scenario_path: str,
+        status_path: Path,
+        extra_args: tuple[str, ...] = (),
+        boot_delay_s: float | None = None,
+    ) -> None:
+        self.mav_port = free_port(socket.SOCK_DGRAM)
+        self.depth_port = free_port(socket.SOCK_STREAM)
+        self.status_path = status_path
+        cmd = [
+            sys.executable,
+            "-m",
+            "app.sim",
+            "--world",
+            scenario_path,
+            "--mavlink",
+            f"udpout://127.0.0.1:{self.mav_port}",
+            "--depth",
+            f"tcp://127.0.0.1:{self.depth_port}",
+            "--status",
+            str(status_path),
+            *extra_args,
+        ]
+        if boot_delay_s is not None:
+            cmd += ["--boot-delay", str(boot_delay_s)]
+        self.cmd = cmd
+        self.proc: subprocess.Popen[str] | None = None
+
+    @property
+    def connect_url(self) -> str:
+        return f"udpin://127.0.0.1:{self.mav_port}"
+
+    @property
+    def depth_url(self) -> str:
+        return f"tcp://127.0.0.1:{self.depth_port}"
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        """Start the process and wait for its ready line."""
+        self.proc = subprocess.Popen(
+            self.cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+        )
+        deadline = time.monotonic() + timeout_s
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                err = self.proc.stderr.read() if self.proc.stderr else ""
+                raise DepthpilotError(
+                    "the built-in simulator exited at start: " + (err.strip().splitlines() or ["no output"])[-1]
+                )
+            if line.startswith(READY_PREFIX):
+                return
+        self.stop()
+        raise DepthpilotError(f"the built-in simulator was not ready within {timeout_s:g} s")
+
+    def stop(self) -> dict[str, Any] | None:
+        """Stop the process (SIGTERM, then SIGKILL) and return its final status."""
+        proc, self.proc = self.proc, None
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        try:
+            return json.loads(self.status_path.read_text())
+        except (OSError, ValueError):
+            return None
+
+
+def _default_run_dir(mission_name: str) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{stamp}-{mission_name}"
+
+
+def _result_json(cfg: Any, report: Any, sim_status: dict[str, Any] | None, run_dir: Path | None) -> dict[str, Any]:
+    from app.missions.base import Outcome
+
+    outcome = report.outcome
+    collisions = None
+    min_clearance = None
+    if sim_status is not None:
+        collisions = int(sim_status.get("collisions", 0))
+        min_clearance = sim_status.get("min_clearance_m")
+        if collisions > 0 and outcome is Outcome.SUCCESS:
+            outcome = Outcome.COLLISION
+    rep = dict(report.report)
+    out: dict[str, Any] = {
+        "mission": cfg.mission,
+        "name": cfg.name,
+        "planner": cfg.planner.kind.value,
+        "outcome": outcome.value,
+        "duration_s": round(report.duration_s, 3),
+        "path_length_m": rep.pop("path_length_m", None),
+        "min_clearance_m": min_clearance,
+        "collisions": collisions,
+        "mode_switches": rep.pop("mode_switches", 0),
+    }
+    if cfg.mission == "figure_eight":
+        out["tracking_rmse_m"] = rep.pop("tracking_rmse_m", None)
+        out["tracking_max_error_m"] = rep.pop("tracking_max_error_m", None)
+    if cfg.mission == "square_gates":
+        out["gates_passed"] = rep.pop("gates_passed", 0)
+        out["gates_total"] = rep.pop("gates_total", len(cfg.gates))
+    if report.error:
+        out["error"] = report.error
+    rep.pop("outcome", None)
+    out.update(rep)
+    out["log_dir"] = None if run_dir is None else str(run_dir)
+    return out
+
+
+def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
+    """What ``depthpilot run`` does; returns the exit code (0 only for success)."""
+    from app.flightlog.writer import FlightLogWriter
+    from app.runtime.depth import DepthRecorder, open_depth_source
+    from app.runtime.supervisor import Supervisor
+    from app.runtime.vehicle import MavsdkVehicle
+
+    cfg = load_mission(args.mission)
+    if args.world is not None:
+        cfg = cfg.model_copy(update={"world": load_world(args.world)})
+    if args.connect is not None and args.sim_args:
+        raise UsageError("simulator options only apply without --connect")
+
+    run_dir = Path(args.log_dir) if args.log_dir else _default_run_dir(cfg.mission)
+    header = {
+        "mission": cfg.model_dump(mode="json"),
+        "world": cfg.world.model_dump(mode="json"),
+        "command": sys.argv,
+        "mission_file": str(args.mission),
+    }
+    flight_log = FlightLogWriter(run_dir, header)
+
+    def progress(line: str) -> None:
+        print(line, file=sys.stderr if args.json else out, flush=True)
+
+    sim: SimProcess | None = None
+    connect = args.connect
+    depth_spec = args.depth
+    sim_status: dict[str, Any] | None = None
+    try:
+        if connect is None:
+            scenario = args.world or args.mission
+            sim = SimProcess(scenario, run_dir / "sim_status.json", args.sim_args, args.boot_delay_s)
+            progress(f"starting the built-in simulator (MAVLink {sim.connect_url}, depth {sim.depth_url})")
+            sim.start()
+            connect = sim.connect_url
+            if depth_spec is None:
+                depth_spec = sim.depth_url
+        needs_depth = cfg.mission in ("square_gates", "obstacle_field")
+        if needs_depth and depth_spec is None:
+            raise UsageError(f"mission {cfg.mission} needs a depth source: --depth tcp://HOST:PORT or replay:FILE")
+        recorder = DepthRecorder(run_dir / "depth.rec", source=depth_spec or "") if args.record and depth_spec else None
+        depth = open_depth_source(depth_spec, recorder=recorder) if depth_spec else None
+        vehicle = MavsdkVehicle(connect)
+        supervisor = Supervisor(cfg, vehicle, depth, flight_log, progress)
+
+        async def fly() -> Any:
+            try:
+                return await supervisor.run()
+            finally:
+                await vehicle.close()
+
+        report = asyncio.run(fly())
+        if recorder is not None:
+            recorder.close()
+    finally:
+        if sim is not None:
+            sim_status = sim.stop()
+        flight_log.close()
+    result = _result_json(cfg, report, sim_status, run_dir)
+    if supervisor.step_ms:
+        steps = sorted(supervisor.step_ms)
+        result["mission_step_p99_ms"] = round(steps[min(len(steps) - 1, int(0.99 * len(steps)))], 3)
+    try:
+        result["setpoint_jitter_p99_ms"] = round(supervisor.streamer.jitter()["period_jitter_p99_ms"], 3)
+    except DepthpilotError:
+        pass
+    (run_dir / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    if not args.json:
+        progress(f"outcome: {result['outcome']}  ({run_dir})")
+    print(json.dumps(result), file=out, flush=True)
+    return 0 if result["outcome"] == "success" else 1
