@@ -121,6 +121,10 @@ class ShieldConfig(_Model):
     psi_x_m: PosFloat = 0.25
     psi_y_m: PosFloat = 0.35
     psi_z_m: PosFloat = 0.25
+    # invalid depth pixels (NaN, 0: stereo holes) take the smallest valid depth within this
+    # many pixels (a min filter); a hole with no valid neighbour counts as an obstacle
+    # at the lens. 0 treats every hole as an obstacle.
+    hole_fill_px: Annotated[int, Field(ge=0, le=16)] = 2
 
 
 class VehicleConfig(_Model):
@@ -196,12 +200,20 @@ class PlannerConfig(_Model):
     T_s: setpoint period; PX4 offboard wants >= 2 Hz and flies best with 20 Hz or
     more, we stream at 50 Hz. T_h: the patch kept; T_safety: the extra checked tail
     in which the vehicle can still brake, which must be < T_h.
+
+    Patches are planned from the end of the queue, so an obstacle first enters the
+    checked horizon between ``v T_safety`` and ``v (T_h + T_safety)`` ahead of the
+    queued end. T_safety = 0.9 s makes the worst case 1.35 m at v_max = 1.5 m/s: more
+    than the 0.56 m stopping distance at a_max = 2 m/s^2, and enough for the ESCAPE
+    law to clear a 1 m wide obstacle sideways (with 0.6 s, a lockstep sweep of box
+    positions got stuck in front of a third of them). T_h = 1 s keeps the plan
+    committed ahead of the vehicle (at most T_h + replan_lead_s) short.
     """
 
     kind: PlannerKind = PlannerKind.HYBRID
     t_s_s: Annotated[float, Field(gt=0, le=0.5)] = 0.02
     t_h_s: PosFloat = 1.0
-    t_safety_s: PosFloat = 0.6
+    t_safety_s: PosFloat = 0.9
     lqr: LqrConfig = LqrConfig()
     limits: LimitsConfig = LimitsConfig()
     escape: EscapeConfig = EscapeConfig()
@@ -209,11 +221,17 @@ class PlannerConfig(_Model):
     goal_tolerance_m: PosFloat = 0.3
     stop_speed_m_s: PosFloat = 0.2
     stuck_timeout_s: PosFloat = 8.0
+    # plan the next patch when the queued plan ends less than this far in the future:
+    # several 30 Hz frames of slack (planning takes ~1 ms) while keeping the plan
+    # committed ahead of the vehicle short (at most T_h + this)
+    replan_lead_s: PosFloat = 0.3
 
     @model_validator(mode="after")
     def _horizons(self) -> "PlannerConfig":
         if self.t_safety_s >= self.t_h_s:
             raise ValueError("t_safety_s: must be < t_h_s")
+        if self.replan_lead_s >= self.t_h_s:
+            raise ValueError("replan_lead_s: must be < t_h_s")
         if self.t_h_s < 2 * self.t_s_s:
             raise ValueError("t_h_s: must be >= 2 * t_s_s")
         return self

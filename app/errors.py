@@ -59,8 +59,24 @@ class DepthFrameError(DepthpilotError):
     """A depth message or frame is malformed (size, dtype, header, values)."""
 
 
+class PerceptionError(DepthpilotError):
+    """A perception query is malformed (array shape, non-finite points, camera mismatch)."""
+
+
+class PlanningError(DepthpilotError):
+    """A planner was given invalid input (non-finite state, bad horizon, wrong goal)."""
+
+
 class VehicleError(DepthpilotError):
     """The autopilot refused, timed out or misbehaved (connect, arm, offboard...)."""
+
+
+class SetpointError(DepthpilotError):
+    """A trajectory patch or setpoint handed to the streamer is invalid (NaN, times)."""
+
+
+class FlightLogError(DepthpilotError):
+    """A flight log cannot be written, or a run directory is missing or malformed."""
 
 
 class MissionAborted(DepthpilotError):

@@ -28,3 +28,4 @@ vehicle:
     psi_x_m: 0.25              # shield plane this far ahead of the point
     psi_y_m: 0.35              # half width: 0.17 m body + props + margin
     psi_z_m: 0.25              # half height
+    hole_fill_px: 2            # a stereo hole takes the smallest depth within 2 px; larger holes are obstacles

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``depthpilot bench <what>``: each module's ``run(quick) -> dict``."""
