@@ -2,12 +2,33 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Trajectory"]
+__all__ = ["Trajectory", "TrajectorySample"]
+
+
+@dataclass(frozen=True, eq=False)
+class TrajectorySample:
+    """One sample of a trajectory in F_W: what the streamer sends at one tick.
+
+    Attributes
+    ----------
+    t_s : float
+        Time on the planner's clock, seconds.
+    p_W, v_W, a_W : (3,) ndarray
+        Position (m), velocity (m/s) and acceleration (m/s^2).
+    yaw_rad : float
+        Heading in F_W, radians.
+    """
+
+    t_s: float
+    p_W: NDArray[np.float64]
+    v_W: NDArray[np.float64]
+    a_W: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    yaw_rad: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +65,20 @@ class Trajectory:
 
     def __len__(self) -> int:
         return len(self.t_s)
+
+    def sample(self, i: int) -> TrajectorySample:
+        """Sample ``i`` (negative indices count from the end)."""
+        return TrajectorySample(
+            float(self.t_s[i]),
+            self.p_W[i].copy(),
+            self.v_W[i].copy(),
+            self.a_W[i].copy(),
+            float(self.yaw_rad[i]),
+        )
+
+    def end(self) -> TrajectorySample:
+        """The last sample: where the next patch starts."""
+        return self.sample(-1)
 
     def slice(self, start: int, stop: int | None = None) -> "Trajectory":
         s = np.s_[start:stop]

@@ -1,0 +1,143 @@
+"""``depthpilot bench planner``: time of one full planner step on a cluttered 640x360 frame.
+
+One step = rollout of T_h + T_safety from the queued end, batch collision check of
+every sample and, when a collision is predicted, the escape search and the escape
+rollouts. Two scenes are timed: an open corridor between obstacles (the common,
+FREE cycle) and an obstacle straight ahead (the GOAL -> ESCAPE cycle); the reported
+percentiles are over both, in equal numbers. The per-frame preparation of the
+collision checker (effective depth, range-minimum table) is paid once per depth frame
+whatever the planner does, so it is timed separately (``frame_prepare_*``) and
+excluded from ``plan_cycle_*``; ``plan_cycle_with_prepare_p99_ms`` includes it.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from app.config import CameraConfig, PlannerConfig, ShieldConfig
+from app.perception.camera import CameraModel, DepthFrame
+from app.planning.apf import ApfPlanner
+from app.planning.hybrid import HybridPlanner
+from app.planning.protocol import Goal, ModeSwitch
+from app.planning.trajectory import TrajectorySample
+from app.state import VehicleState
+
+__all__ = ["run", "render_boxes"]
+
+
+def render_boxes(
+    camera: CameraModel, p_WB_W: np.ndarray, boxes: list[tuple[tuple[float, float, float], tuple[float, float, float]]]
+) -> np.ndarray:
+    """(H, W) float32 optical depth of axis-aligned boxes (centre, full size) seen level from ``p_WB_W``."""
+    R_WC, o = camera.camera_pose_W(np.eye(3), p_WB_W)
+    d = camera.pixel_rays() @ R_WC.T
+    depth = np.full(d.shape[:2], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for c, s in boxes:
+            c_ = np.asarray(c, float)
+            h = np.asarray(s, float) / 2
+            t1 = (c_ - h - o) / d
+            t2 = (c_ + h - o) / d
+            tn = np.nanmax(np.minimum(t1, t2), axis=-1)
+            tf = np.nanmin(np.maximum(t1, t2), axis=-1)
+            depth = np.minimum(depth, np.where((tn <= tf) & (tn > 0), tn, np.inf))
+    return depth.astype(np.float32)
+
+
+def _scene(seed: int, blocked: bool) -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:
+    rng = np.random.default_rng(seed)
+    boxes = []
+    for _ in range(40):
+        x = float(rng.uniform(3.0, 12.0))
+        y = float(rng.uniform(-6.0, 6.0))
+        if abs(y) < 0.9 and x < 6.0:
+            y += 1.8 * np.sign(y or 1.0)  # keep a corridor ahead open
+        r = float(rng.uniform(0.2, 0.5))
+        boxes.append(((x, y, 2.0), (2 * r, 2 * r, 4.0)))
+    if blocked:
+        boxes.append(((2.6, 0.1, 1.5), (0.5, 0.8, 4.0)))
+    return boxes
+
+
+def _percentiles(samples_s: list[float]) -> tuple[float, float, float]:
+    a = np.asarray(samples_s) * 1e3
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max())
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """Time the hybrid and APF planner steps; return the JSON-ready result."""
+    cfg = PlannerConfig()
+    camera = CameraModel.from_config(CameraConfig())
+    shield = ShieldConfig()
+    hybrid = HybridPlanner(cfg, camera, shield)
+    apf = ApfPlanner(cfg, camera, shield)
+    goal = Goal(20.0, 0.0, 1.5)
+    p_W = np.array([0.0, 0.0, 1.5])
+    vs = VehicleState(stamp_s=0.0, p_W=p_W, v_W=np.array([1.2, 0.0, 0.0]))
+    queue_end = TrajectorySample(0.25, np.array([0.3, 0.0, 1.5]), np.array([1.2, 0.0, 0.0]))
+    frames = []
+    for seed in range(2 if quick else 4):
+        for blocked in (False, True):
+            depth = render_boxes(camera, p_W, _scene(seed, blocked))
+            frames.append((blocked, DepthFrame(depth, 0.0, np.eye(3), p_W.copy(), camera, seq=seed)))
+    reps = 20 if quick else 150
+    plan_s: list[float] = []
+    plan_free_s: list[float] = []
+    plan_escape_s: list[float] = []
+    prep_s: list[float] = []
+    apf_s: list[float] = []
+    escapes = 0
+    patches = 0
+    for _ in range(reps):
+        for blocked, frame in frames:
+            # a fresh frame object, so the checker really prepares it
+            f = DepthFrame(frame.depth_m, frame.stamp_s, frame.R_WB, frame.p_WB_W, camera, frame.seq)
+            t0 = time.perf_counter()
+            hybrid.checker.prepare(f)
+            t1 = time.perf_counter()
+            state = hybrid.initial_state(vs, goal)
+            t2 = time.perf_counter()
+            _, patch, events = hybrid.step(state, vs, f, queue_end)
+            t3 = time.perf_counter()
+            prep_s.append(t1 - t0)
+            plan_s.append(t3 - t2)
+            escaped = any(isinstance(e, ModeSwitch) for e in events)
+            (plan_escape_s if escaped else plan_free_s).append(t3 - t2)
+            escapes += escaped
+            patches += patch is not None
+            apf.checker.prepare(f)
+            a_state = apf.initial_state(vs, goal)
+            t4 = time.perf_counter()
+            apf.step(a_state, vs, f, queue_end)
+            apf_s.append(time.perf_counter() - t4)
+    p50, p99, pmax = _percentiles(plan_s)
+    q50, q99, _ = _percentiles(prep_s)
+    a50, a99, _ = _percentiles(apf_s)
+    with_prep = [a + b for a, b in zip(plan_s, prep_s)]
+    _, w99, _ = _percentiles(with_prep)
+    f50, f99, _ = _percentiles(plan_free_s) if plan_free_s else (None, None, None)
+    e50, e99, _ = _percentiles(plan_escape_s) if plan_escape_s else (None, None, None)
+    n = len(plan_s)
+    return {
+        "frame_px": [camera.width_px, camera.height_px],
+        "rollout_steps": hybrid.engine.n_total,
+        "cycles": n,
+        "escape_cycle_fraction": escapes / n,
+        "patch_fraction": patches / n,
+        "plan_cycle_p50_ms": p50,
+        "plan_cycle_p99_ms": p99,
+        "plan_cycle_max_ms": pmax,
+        "plan_free_cycle_p50_ms": f50,
+        "plan_free_cycle_p99_ms": f99,
+        "plan_escape_cycle_p50_ms": e50,
+        "plan_escape_cycle_p99_ms": e99,
+        "frame_prepare_p50_ms": q50,
+        "frame_prepare_p99_ms": q99,
+        "plan_cycle_with_prepare_p99_ms": w99,
+        "apf_cycle_p50_ms": a50,
+        "apf_cycle_p99_ms": a99,
+        "target_plan_cycle_p99_ms": 1.0,
+    }

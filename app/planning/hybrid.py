@@ -1,0 +1,391 @@
+"""The hybrid automaton of thesis section 4.2 as one pure ``step``.
+
+``H = (L, X, Init, f, Inv, E, G, R)``:
+
+* L = {GOAL, ESCAPE, DONE} (:class:`~app.planning.protocol.Mode`).
+* X = R^6, the planned state ``[x, x', y, y', z, z']`` of the double integrator that
+  generates q_d (the state at the end of the queued plan, where the next patch starts).
+* Init = GOAL at the vehicle's state, reference the goal aim point.
+* f: GOAL and ESCAPE run their saturated LQR closed loop toward their reference
+  (:mod:`app.planning.lqr`, :mod:`app.planning.patches`); DONE has none (hold).
+* Inv(GOAL): no collision predicted and not at the goal plane at rest;
+  Inv(ESCAPE): not at the escape point at rest.
+* E and G:
+  - GOAL -> ESCAPE when a collision is predicted in the rollout;
+  - ESCAPE -> GOAL at the escape point (within ``goal_tolerance_m``) at about zero
+    velocity (speed <= ``stop_speed_m_s``);
+  - GOAL -> DONE at the goal plane ``|x - x_g| <= goal_tolerance_m`` at about zero
+    velocity.
+  - ESCAPE -> ESCAPE (an extension): a collision predicted on the way to the escape
+    point searches again from the new collision point.
+* R: GOAL -> ESCAPE (and ESCAPE -> ESCAPE) resets the reference to the escape point
+  found by the search of section 3.3 from the colliding sample (among its FREE
+  candidates, in its order, the first one whose rollout is FREE too); ESCAPE -> GOAL resets
+  it to the goal aim point.
+
+A rollout that leaves the camera's view (OUT_OF_VIEW) is discarded without a mode
+change (section 4.1). Guards are evaluated on the planned state: at the start of a
+step on the queued end state, and inside a rollout, where the kept patch is cut at
+the first sample that satisfies the mode's exit guard, so the jump happens exactly
+there on the next step. Every jump is an event with ``V_1(x_s) - V_2(x_s)``
+(eq. 4.13).
+
+"Stuck" (thesis Fig. 5.13) is no admissible patch, or no progress toward the goal
+(``goal_tolerance_m`` closer), for ``stuck_timeout_s``; the outcome becomes STUCK and
+the planner stops producing patches (the streamer brakes and holds).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.config import PlannerConfig, ShieldConfig
+from app.errors import PlanningError
+from app.perception.camera import CameraModel, DepthFrame
+from app.perception.collision import CollisionChecker, CollisionState
+from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates
+from app.planning.lqr import LawMode, design
+from app.planning.patches import Rollout, RolloutEngine, check_rollout, check_rollouts
+from app.planning.protocol import (
+    CollisionPredicted,
+    DiscardReason,
+    Event,
+    Goal,
+    GoalReached,
+    Mode,
+    ModeSwitch,
+    Outcome,
+    PatchDiscarded,
+    Stuck,
+    TailQueued,
+    stuck_reason,
+)
+from app.planning.stability import lyapunov_matrix, lyapunov_value
+from app.planning.trajectory import Trajectory, TrajectorySample
+from app.state import VehicleState
+
+__all__ = ["HybridState", "HybridPlanner", "Mode", "Outcome"]
+
+_LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
+# FREE escape candidates whose rollouts are tried before giving up on a patch: bounds
+# the cost of an escape cycle (one rollout + one batch check each)
+_ESCAPE_TRIES = 6
+
+
+@dataclass(frozen=True, eq=False)
+class HybridState:
+    """The automaton's discrete state and the planner's bookkeeping.
+
+    Attributes
+    ----------
+    mode : Mode
+    goal : Goal
+    reference_W : (3,) ndarray
+        Position reference of the active law (goal aim point or escape point), metres.
+    outcome : Outcome
+    escape : EscapeResult or None
+        The escape point being flown to (ESCAPE only).
+    last_ok_s : float
+        Last time the plan ahead was admissible (a patch accepted, or none needed).
+    best_distance_m : float
+        Closest the vehicle has come to the goal aim point, metres.
+    last_progress_s : float
+        Last time ``best_distance_m`` improved by ``goal_tolerance_m``.
+    switches : int
+        Number of mode switches so far.
+    tail : Trajectory or None
+        The checked-but-not-kept T_safety tail of the last accepted rollout, when it
+        continues the queue (queued instead of braking if the next rollout is
+        discarded).
+    """
+
+    mode: Mode
+    goal: Goal
+    reference_W: NDArray[np.float64]
+    outcome: Outcome
+    escape: EscapeResult | None
+    last_ok_s: float
+    best_distance_m: float
+    last_progress_s: float
+    switches: int = 0
+    tail: Trajectory | None = None
+
+
+def _finite3(name: str, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise PlanningError(f"{name} must be a finite 3-vector, got {x!r}")
+    return a
+
+
+class HybridPlanner:
+    """The GOAL/ESCAPE/DONE receding-horizon planner (implements ``Planner``).
+
+    Parameters
+    ----------
+    cfg : PlannerConfig
+    camera : CameraModel
+        The depth camera the frames come from.
+    shield : ShieldConfig
+        The shield of the collision check.
+    yaw_rad : float
+        Heading of every patch in F_W; 0 keeps the camera facing the goal (+x).
+    """
+
+    def __init__(
+        self, cfg: PlannerConfig, camera: CameraModel, shield: ShieldConfig, yaw_rad: float = 0.0
+    ) -> None:
+        if not math.isfinite(yaw_rad):
+            raise PlanningError(f"yaw_rad must be finite, got {yaw_rad!r}")
+        self.cfg = cfg
+        self.design = design(cfg)
+        self.engine = RolloutEngine(cfg, self.design)
+        self.checker = CollisionChecker(camera, shield)
+        self.yaw_rad = float(yaw_rad)
+        self.P = {
+            Mode.GOAL: lyapunov_matrix(self.design.goal.A_cl, self.design.goal.Q),
+            Mode.ESCAPE: lyapunov_matrix(self.design.escape.A_cl, self.design.escape.Q),
+        }
+
+    # ------------------------------------------------------------------ guards
+
+    def at_goal(self, goal: Goal, p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> bool:
+        """G(GOAL -> DONE): on the goal plane x = x_g, at about zero velocity."""
+        return bool(
+            abs(p_W[0] - goal.x_m) <= self.cfg.goal_tolerance_m
+            and np.linalg.norm(v_W) <= self.cfg.stop_speed_m_s
+        )
+
+    def at_escape_point(
+        self, point_W: NDArray[np.float64], p_W: NDArray[np.float64], v_W: NDArray[np.float64]
+    ) -> bool:
+        """G(ESCAPE -> GOAL): at the escape point, at about zero velocity."""
+        return bool(
+            np.linalg.norm(p_W - point_W) <= self.cfg.goal_tolerance_m
+            and np.linalg.norm(v_W) <= self.cfg.stop_speed_m_s
+        )
+
+    # ------------------------------------------------------------------ Lyapunov
+
+    def lyapunov(self, mode: Mode, x_s: NDArray[np.float64], reference_W: NDArray[np.float64]) -> float:
+        """``V_mode(x_s - x_ref)`` with the reference at rest; 0 for DONE."""
+        if mode is Mode.DONE:
+            return 0.0
+        e = x_s.copy()
+        e[0::2] -= reference_W
+        return lyapunov_value(self.P[mode], e)
+
+    def _switch(
+        self,
+        stamp_s: float,
+        state: HybridState,
+        target: Mode,
+        x_s: NDArray[np.float64],
+        new_reference_W: NDArray[np.float64],
+    ) -> ModeSwitch:
+        v_src = self.lyapunov(state.mode, x_s, state.reference_W)
+        v_tgt = self.lyapunov(target, x_s, new_reference_W)
+        return ModeSwitch(
+            stamp_s=stamp_s,
+            source=state.mode,
+            target=target,
+            x_s=x_s.copy(),
+            v_source=v_src,
+            v_target=v_tgt,
+            delta_v=v_src - v_tgt,  # eq. 4.13
+            reference_W=np.asarray(new_reference_W, dtype=float).copy(),
+        )
+
+    # ------------------------------------------------------------------ protocol
+
+    def initial_state(self, vehicle_state: VehicleState, goal: Goal) -> HybridState:
+        """GOAL mode toward ``goal``, clocks started at ``vehicle_state.stamp_s``."""
+        if not all(math.isfinite(c) for c in (goal.x_m, goal.y_m, goal.z_m)):
+            raise PlanningError(f"goal must be finite, got {goal!r}")
+        now = float(vehicle_state.stamp_s)
+        p = _finite3("vehicle_state.p_W", vehicle_state.p_W)
+        return HybridState(
+            mode=Mode.GOAL,
+            goal=goal,
+            reference_W=goal.p_W,
+            outcome=Outcome.RUNNING,
+            escape=None,
+            last_ok_s=now,
+            best_distance_m=float(np.linalg.norm(goal.p_W - p)),
+            last_progress_s=now,
+        )
+
+    def step(
+        self,
+        state: HybridState,
+        vehicle_state: VehicleState,
+        frame: DepthFrame | None,
+        queue_end: TrajectorySample | None,
+    ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
+        """One planning cycle (see :class:`app.planning.protocol.Planner`)."""
+        if state.outcome is not Outcome.RUNNING:
+            return state, None, ()
+        now = float(vehicle_state.stamp_s)
+        if not math.isfinite(now):
+            raise PlanningError(f"vehicle_state.stamp_s must be finite, got {now!r}")
+        p_veh = _finite3("vehicle_state.p_W", vehicle_state.p_W)
+        events: list[Event] = []
+
+        # progress toward the goal, measured on the vehicle (not the plan)
+        dist = float(np.linalg.norm(state.goal.p_W - p_veh))
+        if dist <= state.best_distance_m - self.cfg.goal_tolerance_m:
+            state = replace(state, best_distance_m=dist, last_progress_s=now)
+
+        # where the next patch starts: the queued end, or the vehicle if the queue is
+        # empty or already behind us
+        if queue_end is not None and queue_end.t_s >= now - self.cfg.t_s_s:
+            t0 = float(queue_end.t_s)
+            p0 = _finite3("queue_end.p_W", queue_end.p_W)
+            v0 = _finite3("queue_end.v_W", queue_end.v_W)
+            if t0 - now > self.cfg.replan_lead_s:
+                state = replace(state, last_ok_s=now)
+                return self._stuck_check(state, now, None, events)
+        else:
+            t0 = now
+            p0 = p_veh
+            v0 = _finite3("vehicle_state.v_W", vehicle_state.v_W)
+        x0 = np.empty(6)
+        x0[0::2] = p0
+        x0[1::2] = v0
+
+        # guards on the planned state
+        if state.mode is Mode.GOAL and self.at_goal(state.goal, p0, v0):
+            events.append(self._switch(now, state, Mode.DONE, x0, state.goal.p_W))
+            events.append(GoalReached(now, p0.copy()))
+            done = replace(state, mode=Mode.DONE, outcome=Outcome.SUCCESS, switches=state.switches + 1)
+            return done, None, tuple(events)
+        if state.mode is Mode.ESCAPE and self.at_escape_point(state.reference_W, p0, v0):
+            events.append(self._switch(now, state, Mode.GOAL, x0, state.goal.p_W))
+            state = replace(
+                state, mode=Mode.GOAL, reference_W=state.goal.p_W, escape=None, switches=state.switches + 1
+            )
+
+        if frame is None:
+            events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_FRAME))
+            return self._stuck_check(state, now, None, events)
+
+        rollout = self.engine.rollout(_LAW[state.mode], t0, p0, v0, state.reference_W)
+        verdict = check_rollout(self.checker, frame, rollout)
+        if verdict.state is CollisionState.OUT_OF_VIEW:
+            events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
+            return self._discarded(state, now, t0, events, out_of_view=True)
+        if verdict.state is CollisionState.COLLISION:
+            assert verdict.index is not None
+            q_c = rollout.p_W[verdict.index]
+            events.append(CollisionPredicted(now, state.mode, verdict.index, q_c.copy()))
+            found = self._escape(frame, q_c, t0, p0, v0)
+            if found is None:
+                events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_ESCAPE))
+                return self._discarded(state, now, t0, events)
+            esc, escape_rollout = found
+            # G fired (GOAL -> ESCAPE, or ESCAPE -> ESCAPE); R resets the reference
+            events.append(self._switch(now, state, Mode.ESCAPE, x0, esc.point_W))
+            state = replace(
+                state,
+                mode=Mode.ESCAPE,
+                reference_W=esc.point_W.copy(),
+                escape=esc,
+                switches=state.switches + 1,
+            )
+            if escape_rollout is None:
+                events.append(PatchDiscarded(now, state.mode, DiscardReason.COLLISION))
+                return self._discarded(state, now, t0, events)
+            rollout = escape_rollout
+
+        keep = self._keep(state, rollout)
+        patch = rollout.patch(keep, self.yaw_rad)
+        tail = None
+        if keep == self.engine.n_h:
+            tail = rollout.patch(len(rollout) - 1, self.yaw_rad).slice(keep)
+        state = replace(state, last_ok_s=now, tail=tail)
+        return self._stuck_check(state, now, patch, events)
+
+    # ------------------------------------------------------------------ helpers
+
+    def _escape(
+        self,
+        frame: DepthFrame,
+        q_collision_W: NDArray[np.float64],
+        t0_s: float,
+        p0_W: NDArray[np.float64],
+        v0_W: NDArray[np.float64],
+    ) -> tuple[EscapeResult, Rollout | None] | None:
+        """The escape point (section 3.3) and, when one is admissible, its rollout.
+
+        The candidates of the search are taken in its order of preference (nearest
+        ring first); the first FREE one is the thesis's escape point. The path to it
+        matters too: the ESCAPE law flies straight at it and may clip the obstacle's
+        corner, so the first ``_ESCAPE_TRIES`` FREE candidates are rolled out and the
+        first whose whole rollout is FREE wins. When none is, the nearest FREE
+        candidate is returned with no rollout (the automaton still switches; the
+        patch is discarded). None when no candidate is FREE.
+        """
+        pts, dirs, dist = escape_candidates(q_collision_W, self.cfg.escape)
+        states = self.checker.check(frame, pts)
+        free = np.flatnonzero(states == CollisionState.FREE)
+        if free.size == 0:
+            return None
+
+        def result(k: int) -> EscapeResult:
+            return EscapeResult(
+                point_W=pts[k].copy(),
+                direction=EscapeDirection(int(dirs[k])),
+                distance_m=float(dist[k]),
+                checked=int(pts.shape[0]),
+            )
+
+        tries = free[:_ESCAPE_TRIES]
+        rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k]) for k in tries]
+        for k, rollout, verdict in zip(tries, rollouts, check_rollouts(self.checker, frame, rollouts)):
+            if verdict.state is CollisionState.FREE:
+                return result(int(k)), rollout
+        return result(int(free[0])), None
+
+    def _keep(self, state: HybridState, rollout: Rollout) -> int:
+        """Samples of the rollout to keep: T_h, cut at the first exit-guard sample."""
+        n_h = self.engine.n_h
+        p, v = rollout.p_W[1 : n_h + 1], rollout.v_W[1 : n_h + 1]
+        slow = np.einsum("ij,ij->i", v, v) <= self.cfg.stop_speed_m_s**2
+        if state.mode is Mode.GOAL:
+            there = np.abs(p[:, 0] - state.goal.x_m) <= self.cfg.goal_tolerance_m
+        else:
+            d = p - state.reference_W
+            there = np.einsum("ij,ij->i", d, d) <= self.cfg.goal_tolerance_m**2
+        hits = np.flatnonzero(slow & there)
+        return int(hits[0]) + 1 if hits.size else n_h
+
+    def _discarded(
+        self, state: HybridState, now: float, t0_s: float, events: list[Event], out_of_view: bool = False
+    ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
+        """No admissible rollout.
+
+        When it only left the view (no collision predicted), queue the last rollout's
+        checked tail if it continues the queue: it was checked, against the frame it
+        was planned with, and it keeps the vehicle moving along the same law (toward
+        the escape point, typically, which a closer camera can no longer see whole).
+        Otherwise nothing: the streamer brakes and holds.
+        """
+        tail = state.tail
+        state = replace(state, tail=None)
+        if out_of_view and tail is not None and abs(float(tail.t_s[0]) - (t0_s + self.cfg.t_s_s)) < 0.5 * self.cfg.t_s_s:
+            events.append(TailQueued(now, state.mode, len(tail)))
+            return self._stuck_check(replace(state, last_ok_s=now), now, tail, events)
+        return self._stuck_check(state, now, None, events)
+
+    def _stuck_check(
+        self, state: HybridState, now: float, patch: Trajectory | None, events: list[Event]
+    ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
+        found = stuck_reason(now, state.last_ok_s, state.last_progress_s, self.cfg.stuck_timeout_s)
+        if found is None:
+            return state, patch, tuple(events)
+        events.append(Stuck(now, found[0], found[1]))
+        return replace(state, outcome=Outcome.STUCK), None, tuple(events)

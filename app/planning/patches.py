@@ -1,0 +1,345 @@
+"""Receding-horizon patches (thesis section 4.1).
+
+From the end state of the trajectory already queued, the current mode's closed loop
+``u = -K (x - x_ref)`` is rolled forward on the ZOH double integrator for
+``T_h + T_safety``; the whole rollout is collision-checked against the latest depth
+frame and, when it is FREE, its first ``T_h`` is kept and queued. The tail
+``T_safety`` is checked but not kept: it is where the vehicle would still be safe if
+the next patch came late, and the next rollout in the same mode starts on it.
+
+Alone, the LQR commands huge accelerations toward a far goal (tens of m/s^2 for a
+goal 20 m away), so the configured limits act inside the rollout: the commanded
+acceleration is clipped to ``|a| <= a_max`` and the velocity to a horizontal speed
+``<= v_max`` and ``|v_z| <= v_z_max`` (the velocity change of a step is the clipped
+one, so the acceleration limit still holds). Every sample keeps time, position,
+velocity and the acceleration applied from it, consistent with the ZOH update
+``p' = p + v T + a T^2 / 2``, ``v' = v + a T``: the streamer sends all three.
+
+The rollout is a short scalar loop (about 80 steps): it is written by hand with
+Python floats because the saturation makes it nonlinear (no matrix power applies)
+and, at this size, numpy's per-call overhead would dominate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from app.config import LimitsConfig, PlannerConfig, ShieldConfig
+from app.errors import PlanningError
+from app.perception.camera import CameraModel, DepthFrame
+from app.perception.collision import CollisionChecker, CollisionState
+from app.planning.lqr import LawMode, LqrDesign, LqrLaw
+from app.planning.trajectory import Trajectory
+
+__all__ = ["Rollout", "RolloutEngine", "RolloutCheck", "check_rollout", "check_rollouts", "near_field_depth_m", "horizon_steps"]
+
+
+def horizon_steps(duration_s: float, t_s_s: float) -> int:
+    """Number of T_s steps in ``duration_s`` (rounded; at least 1)."""
+    return max(1, int(round(duration_s / t_s_s)))
+
+
+@dataclass(frozen=True, eq=False)
+class Rollout:
+    """A closed-loop rollout of N + 1 samples; sample 0 is the start state.
+
+    Attributes
+    ----------
+    mode : LawMode
+    t_s : (N + 1,) ndarray
+        Times, seconds (``t_0 + k T_s``).
+    p_W, v_W : (N + 1, 3) ndarray
+        Positions (m) and velocities (m/s) in F_W.
+    a_W : (N + 1, 3) ndarray
+        Acceleration applied from each sample to the next, m/s^2 (the last one is the
+        command at the final state, for continuity).
+    reference_W : (3,) ndarray
+        Position reference of the law (zero velocity), metres.
+    """
+
+    mode: LawMode
+    t_s: NDArray[np.float64]
+    p_W: NDArray[np.float64]
+    v_W: NDArray[np.float64]
+    a_W: NDArray[np.float64]
+    reference_W: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+    def patch(self, stop: int, yaw_rad: float) -> Trajectory:
+        """Samples ``1 .. stop`` (inclusive) as a Trajectory: sample 0 is already queued."""
+        if not 1 <= stop < len(self.t_s):
+            raise PlanningError(f"patch end {stop} outside the rollout (1..{len(self.t_s) - 1})")
+        s = np.s_[1 : stop + 1]
+        return Trajectory(
+            self.t_s[s].copy(),
+            self.p_W[s].copy(),
+            self.v_W[s].copy(),
+            self.a_W[s].copy(),
+            np.full(stop, float(yaw_rad)),
+        )
+
+
+class RolloutEngine:
+    """Saturated closed-loop rollouts of both laws, with the matrices precomputed.
+
+    Parameters
+    ----------
+    cfg : PlannerConfig
+        Gives T_s, T_h, T_safety and the limits.
+    design : LqrDesign
+        The two LQR laws at ``cfg.t_s_s``.
+    """
+
+    def __init__(self, cfg: PlannerConfig, design: LqrDesign) -> None:
+        if abs(design.goal.t_s_s - cfg.t_s_s) > 1e-12:
+            raise PlanningError("the LQR design and the planner config disagree on T_s")
+        self.t_s_s = cfg.t_s_s
+        self.limits: LimitsConfig = cfg.limits
+        self.n_h = horizon_steps(cfg.t_h_s, cfg.t_s_s)
+        self.n_safety = horizon_steps(cfg.t_safety_s, cfg.t_s_s)
+        self.n_total = self.n_h + self.n_safety
+        self.design = design
+        # per-law scalar gains for the hand-written loop
+        self._gains = {
+            mode: (tuple(float(g) for g in law.k_p), tuple(float(g) for g in law.k_v))
+            for mode, law in ((LawMode.GOAL, design.goal), (LawMode.ESCAPE, design.escape))
+        }
+
+    def law(self, mode: LawMode) -> LqrLaw:
+        return self.design.law(mode)
+
+    def rollout(
+        self,
+        mode: LawMode,
+        t0_s: float,
+        p0_W: ArrayLike,
+        v0_W: ArrayLike,
+        reference_W: ArrayLike,
+        n_steps: int | None = None,
+    ) -> Rollout:
+        """Roll the saturated closed loop of ``mode`` forward from (p0, v0).
+
+        Parameters
+        ----------
+        mode : LawMode
+        t0_s : float
+            Time of the start state, seconds.
+        p0_W, v0_W : (3,) array_like
+            Start position (m) and velocity (m/s) in F_W.
+        reference_W : (3,) array_like
+            Position to converge to (at zero velocity), metres.
+        n_steps : int, optional
+            Steps to roll; default ``T_h + T_safety`` in steps.
+
+        Returns
+        -------
+        Rollout
+            ``n_steps + 1`` samples.
+        """
+        p0 = np.asarray(p0_W, dtype=float)
+        v0 = np.asarray(v0_W, dtype=float)
+        ref = np.asarray(reference_W, dtype=float)
+        for name, arr in (("p0_W", p0), ("v0_W", v0), ("reference_W", ref)):
+            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+                raise PlanningError(f"{name} must be a finite 3-vector, got {arr!r}")
+        if not math.isfinite(t0_s):
+            raise PlanningError(f"t0_s must be finite, got {t0_s!r}")
+        n = self.n_total if n_steps is None else int(n_steps)
+        if n < 1:
+            raise PlanningError(f"n_steps must be >= 1, got {n}")
+        (kpx, kpy, kpz), (kvx, kvy, kvz) = self._gains[mode]
+        T = self.t_s_s
+        half_T2 = 0.5 * T * T
+        a_max = self.limits.a_max_m_s2
+        a_max2 = a_max * a_max
+        dv_max = a_max * T
+        v_max = self.limits.v_max_m_s
+        v_max2 = v_max * v_max
+        vz_max = self.limits.v_z_max_m_s
+        rx, ry, rz = float(ref[0]), float(ref[1]), float(ref[2])
+        px, py, pz = float(p0[0]), float(p0[1]), float(p0[2])
+        vx, vy, vz = float(v0[0]), float(v0[1]), float(v0[2])
+        P = [0.0] * (3 * (n + 1))
+        V = [0.0] * (3 * (n + 1))
+        A = [0.0] * (3 * (n + 1))
+        P[0], P[1], P[2] = px, py, pz
+        V[0], V[1], V[2] = vx, vy, vz
+        sqrt = math.sqrt
+        for k in range(n + 1):
+            # u = -K (x - x_ref), per axis (K is block diagonal)
+            ax = -kpx * (px - rx) - kvx * vx
+            ay = -kpy * (py - ry) - kvy * vy
+            az = -kpz * (pz - rz) - kvz * vz
+            a2 = ax * ax + ay * ay + az * az
+            if a2 > a_max2:
+                s = a_max / sqrt(a2)
+                ax *= s
+                ay *= s
+                az *= s
+            nvx = vx + ax * T
+            nvy = vy + ay * T
+            nvz = vz + az * T
+            h2 = nvx * nvx + nvy * nvy
+            if h2 > v_max2 or nvz > vz_max or nvz < -vz_max:
+                # project the next velocity onto the admissible set, then keep the
+                # change within a_max T (it already is when v was admissible:
+                # projection onto a convex set is non-expansive)
+                if h2 > v_max2:
+                    s = v_max / sqrt(h2)
+                    nvx *= s
+                    nvy *= s
+                nvz = vz_max if nvz > vz_max else (-vz_max if nvz < -vz_max else nvz)
+                dx, dy, dz = nvx - vx, nvy - vy, nvz - vz
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 > dv_max * dv_max:
+                    s = dv_max / sqrt(d2)
+                    dx *= s
+                    dy *= s
+                    dz *= s
+                ax, ay, az = dx / T, dy / T, dz / T
+                nvx, nvy, nvz = vx + dx, vy + dy, vz + dz
+            i = 3 * k
+            A[i], A[i + 1], A[i + 2] = ax, ay, az
+            if k == n:
+                break
+            # exact ZOH step of the double integrator (eq. 4.4)
+            px += vx * T + ax * half_T2
+            py += vy * T + ay * half_T2
+            pz += vz * T + az * half_T2
+            vx, vy, vz = nvx, nvy, nvz
+            j = i + 3
+            P[j], P[j + 1], P[j + 2] = px, py, pz
+            V[j], V[j + 1], V[j + 2] = vx, vy, vz
+        t = t0_s + T * np.arange(n + 1)
+        return Rollout(
+            mode=mode,
+            t_s=t,
+            p_W=np.array(P).reshape(n + 1, 3),
+            v_W=np.array(V).reshape(n + 1, 3),
+            a_W=np.array(A).reshape(n + 1, 3),
+            reference_W=ref.copy(),
+        )
+
+
+def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> float:
+    """Optical depth nearer than which the shield around the vehicle cannot be seen whole.
+
+    For a shield straight ahead of the body (its centre on the body's y and z), the
+    camera sees it whole only beyond ``(psi + |camera offset|) / tan(half fov - tilt)``
+    along each image axis, where the tilt is the angle between the optical axis and
+    F_W's x axis (pitch for the vertical, yaw for the horizontal) at capture. Nearer,
+    every such shield is OUT_OF_VIEW whatever the scene, so the first samples of a
+    rollout that starts at the vehicle (hover, take-off) always are.
+
+    Parameters
+    ----------
+    camera : CameraModel
+    shield : ShieldConfig
+    R_WB : (3, 3) ndarray
+        Body attitude at capture.
+
+    Returns
+    -------
+    float
+        Depth along the optical axis, metres.
+    """
+    R_WC, _ = camera.camera_pose_W(R_WB, np.zeros(3))
+    axis_W = R_WC[:, 2]
+    elevation = abs(math.asin(max(-1.0, min(1.0, float(axis_W[2])))))
+    azimuth = abs(math.atan2(float(axis_W[1]), float(axis_W[0])))
+    half_h = math.atan((camera.width_px / 2.0) / camera.fx_px)
+    half_v = math.atan((camera.height_px / 2.0) / camera.fy_px)
+    # a camera tilted by more than its half field of view sees no shield straight
+    # ahead at any depth; keep a sliver so the bound stays finite
+    tan_h = math.tan(max(half_h - azimuth, 0.05))
+    tan_v = math.tan(max(half_v - elevation, 0.05))
+    off = camera.p_BC_B
+    return float(
+        max(
+            (shield.psi_y_m + abs(off[1])) / tan_h,
+            (shield.psi_z_m + abs(off[2])) / tan_v,
+            camera.min_range_m,
+        )
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutCheck:
+    """The collision verdict on a whole rollout.
+
+    Attributes
+    ----------
+    state : CollisionState
+        FREE when every checked sample is FREE; otherwise the state of the first sample
+        that is not (COLLISION or OUT_OF_VIEW).
+    index : int or None
+        That first sample's index in the rollout (None when FREE).
+    states : (N + 1,) int8 ndarray
+        Per-sample states as the checker returned them.
+    blind : int
+        Number of leading samples in the near field (see :func:`check_rollout`).
+    """
+
+    state: CollisionState
+    index: int | None
+    states: NDArray[np.int8]
+    blind: int
+
+
+def check_rollout(checker: CollisionChecker, frame: DepthFrame, rollout: Rollout) -> RolloutCheck:
+    """Batch collision check of every rollout sample against one depth frame.
+
+    Samples are checked in one call; the first sample that is not FREE decides.
+    Leading samples that are OUT_OF_VIEW while their shield is nearer to the camera
+    than the near field (:func:`near_field_depth_m`) are the vehicle's immediate
+    surroundings, which no camera of this field of view can show whole and which the
+    previous patch's T_safety tail was checked through from an earlier frame: they are
+    skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
+    (psi_y / 2, psi_z / 2) of the vehicle's position at capture.
+
+    Parameters
+    ----------
+    checker : CollisionChecker
+    frame : DepthFrame
+    rollout : Rollout
+    """
+    return check_rollouts(checker, frame, [rollout])[0]
+
+
+def check_rollouts(checker: CollisionChecker, frame: DepthFrame, rollouts: list[Rollout]) -> list[RolloutCheck]:
+    """:func:`check_rollout` for several rollouts with a single batch call of the checker."""
+    if not rollouts:
+        return []
+    p_all = np.concatenate([r.p_W for r in rollouts])
+    states_all = checker.check(frame, p_all)
+    near_field_m = near_field_depth_m(frame.camera, checker.shield, frame.R_WB)
+    p_shield = p_all.copy()
+    p_shield[:, 0] += checker.shield.psi_x_m
+    z_all = frame.camera.world_to_camera(p_shield, frame.R_WB, frame.p_WB_W)[:, 2]
+    sh = checker.shield
+    off = p_all - frame.p_WB_W
+    # ... and that stay in front of the vehicle: within half a shield of where it was
+    # at capture, sideways and vertically, so that a sideways move is never flown blind
+    ahead_all = (np.abs(off[:, 1]) <= 0.5 * sh.psi_y_m) & (np.abs(off[:, 2]) <= 0.5 * sh.psi_z_m)
+    blind_all = (states_all == CollisionState.OUT_OF_VIEW) & (z_all < near_field_m) & ahead_all
+    out: list[RolloutCheck] = []
+    start = 0
+    for r in rollouts:
+        n = len(r)
+        states = states_all[start : start + n]
+        not_blind = np.flatnonzero(~blind_all[start : start + n])
+        blind = int(not_blind[0]) if not_blind.size else n
+        start += n
+        bad = np.flatnonzero(states[blind:] != CollisionState.FREE)
+        if bad.size == 0:
+            out.append(RolloutCheck(CollisionState.FREE, None, states, blind))
+        else:
+            i = int(bad[0]) + blind
+            out.append(RolloutCheck(CollisionState(int(states[i])), i, states, blind))
+    return out

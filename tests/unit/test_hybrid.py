@@ -1,0 +1,242 @@
+"""The hybrid automaton: guards fire exactly at their conditions, resets, OUT_OF_VIEW, stuck."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.config import CameraConfig, PlannerConfig, ShieldConfig
+from app.perception.camera import CameraModel, DepthFrame
+from app.planning.hybrid import HybridPlanner
+from app.planning.protocol import (
+    CollisionPredicted,
+    DiscardReason,
+    Goal,
+    GoalReached,
+    Mode,
+    ModeSwitch,
+    Outcome,
+    PatchDiscarded,
+    Stuck,
+    StuckReason,
+)
+from app.planning.trajectory import Trajectory, TrajectorySample
+from app.state import VehicleState
+
+CAMERA = CameraModel.from_config(CameraConfig(width_px=320, height_px=180))
+CFG = PlannerConfig()
+GOAL = Goal(12.0, 0.0, 1.5)
+
+
+def _render(p_W, boxes=(), wall_x=None) -> DepthFrame:
+    """Level camera at p_W; axis-aligned boxes (centre, size) and an optional wall x = wall_x."""
+    p = np.asarray(p_W, float)
+    R_WC, o = CAMERA.camera_pose_W(np.eye(3), p)
+    d = CAMERA.pixel_rays() @ R_WC.T
+    depth = np.full(d.shape[:2], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if wall_x is not None:
+            depth = np.where(d[..., 0] > 0, (wall_x - o[0]) / d[..., 0], np.inf)
+        for c, s in boxes:
+            c, h = np.asarray(c, float), np.asarray(s, float) / 2
+            t1, t2 = (c - h - o) / d, (c + h - o) / d
+            tn = np.nanmax(np.minimum(t1, t2), axis=-1)
+            tf = np.nanmin(np.maximum(t1, t2), axis=-1)
+            depth = np.minimum(depth, np.where((tn <= tf) & (tn > 0), tn, np.inf))
+    return DepthFrame(depth.astype(np.float32), 0.0, np.eye(3), p, CAMERA)
+
+
+def _planner(cfg: PlannerConfig = CFG) -> HybridPlanner:
+    return HybridPlanner(cfg, CAMERA, ShieldConfig())
+
+
+def _vs(t: float, p=(0.0, 0.0, 1.5), v=(0.0, 0.0, 0.0)) -> VehicleState:
+    return VehicleState(stamp_s=t, p_W=np.asarray(p, float), v_W=np.asarray(v, float))
+
+
+def _qe(t: float, p, v=(0.0, 0.0, 0.0)) -> TrajectorySample:
+    return TrajectorySample(t, np.asarray(p, float), np.asarray(v, float))
+
+
+def test_free_space_gives_a_t_h_patch_from_the_queued_end() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st2, patch, events = pl.step(st, _vs(1.0), _render((0, 0, 1.5)), _qe(1.2, (0.3, 0, 1.5), (1.0, 0, 0)))
+    assert st2.mode is Mode.GOAL and patch is not None and events == ()
+    assert len(patch) == pl.engine.n_h
+    assert patch.t_s[0] == pytest.approx(1.2 + CFG.t_s_s)
+    assert patch.p_W[0, 0] > 0.3
+
+
+def test_no_patch_while_the_queue_reaches_beyond_the_replan_lead() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    end_t = 1.0 + CFG.replan_lead_s + 0.05
+    _, patch, _ = pl.step(st, _vs(1.0), _render((0, 0, 1.5)), _qe(end_t, (1, 0, 1.5), (1, 0, 0)))
+    assert patch is None
+    _, patch, _ = pl.step(st, _vs(1.0), _render((0, 0, 1.5)), _qe(end_t - 0.1, (1, 0, 1.5), (1, 0, 0)))
+    assert patch is not None
+
+
+@pytest.mark.parametrize(
+    "dx, speed, fires",
+    [
+        (0.0, 0.0, True),
+        (CFG.goal_tolerance_m - 1e-6, 0.0, True),
+        (-(CFG.goal_tolerance_m - 1e-6), CFG.stop_speed_m_s - 1e-6, True),
+        (CFG.goal_tolerance_m + 1e-6, 0.0, False),
+        (0.0, CFG.stop_speed_m_s + 1e-6, False),
+    ],
+)
+def test_goal_guard_fires_exactly_on_the_goal_plane_at_rest(dx: float, speed: float, fires: bool) -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    p = (GOAL.x_m + dx, 1.0, 1.5)  # any y: the goal is the plane
+    st2, patch, events = pl.step(st, _vs(5.0, p), _render(p), _qe(5.0, p, (speed, 0, 0)))
+    assert (st2.mode is Mode.DONE) is fires
+    assert (st2.outcome is Outcome.SUCCESS) is fires
+    if fires:
+        assert patch is None
+        sw = [e for e in events if isinstance(e, ModeSwitch)]
+        assert len(sw) == 1 and (sw[0].source, sw[0].target) == (Mode.GOAL, Mode.DONE)
+        assert any(isinstance(e, GoalReached) for e in events)
+        # once DONE, nothing more is planned
+        assert pl.step(st2, _vs(6.0, p), _render(p), None)[1:] == (None, ())
+
+
+def _escape_state(pl: HybridPlanner, point):
+    st = pl.initial_state(_vs(0.0), GOAL)
+    from dataclasses import replace
+
+    return replace(st, mode=Mode.ESCAPE, reference_W=np.asarray(point, float))
+
+
+@pytest.mark.parametrize(
+    "offset, speed, fires",
+    [
+        ((0.0, 0.0, 0.0), 0.0, True),
+        ((0.0, CFG.goal_tolerance_m - 1e-6, 0.0), CFG.stop_speed_m_s - 1e-6, True),
+        ((0.0, CFG.goal_tolerance_m + 1e-6, 0.0), 0.0, False),
+        ((0.0, 0.0, 0.0), CFG.stop_speed_m_s + 1e-6, False),
+    ],
+)
+def test_escape_guard_fires_exactly_at_the_escape_point_at_rest(offset, speed: float, fires: bool) -> None:
+    pl = _planner()
+    point = np.array([3.0, 1.0, 1.5])
+    st = _escape_state(pl, point)
+    p = point + np.asarray(offset)
+    st2, _, events = pl.step(st, _vs(2.0, p), _render(p), _qe(2.0, p, (0, speed, 0)))
+    switched = [e for e in events if isinstance(e, ModeSwitch) and e.source is Mode.ESCAPE and e.target is Mode.GOAL]
+    assert bool(switched) is fires
+    assert (st2.mode is Mode.GOAL) is fires
+    if fires:
+        np.testing.assert_allclose(st2.reference_W, GOAL.p_W)  # R resets to the goal
+
+
+def test_predicted_collision_switches_to_escape_with_the_lyapunov_difference() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    p0, v0 = np.array([0.5, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
+    frame = _render((0, 0, 1.5), boxes=[((2.6, 0.0, 1.5), (0.5, 1.0, 4.0))])
+    st2, patch, events = pl.step(st, _vs(1.0), frame, _qe(1.2, p0, v0))
+    assert st2.mode is Mode.ESCAPE and st2.switches == 1
+    hit = [e for e in events if isinstance(e, CollisionPredicted)]
+    sw = [e for e in events if isinstance(e, ModeSwitch)]
+    assert len(hit) == 1 and len(sw) == 1
+    assert hit[0].q_W[0] + ShieldConfig().psi_x_m >= 2.35 - 0.05  # where the shield meets the box
+    s = sw[0]
+    assert (s.source, s.target) == (Mode.GOAL, Mode.ESCAPE)
+    np.testing.assert_allclose(s.reference_W, st2.reference_W)
+    # hand: V_i = e_i^T P_i e_i with e_i = x_s - [ref_i at rest]
+    x = np.array([0.5, 1.5, 0.0, 0.0, 1.5, 0.0])
+    e_g, e_e = x.copy(), x.copy()
+    e_g[0::2] -= GOAL.p_W
+    e_e[0::2] -= s.reference_W
+    v_g = e_g @ pl.P[Mode.GOAL] @ e_g
+    v_e = e_e @ pl.P[Mode.ESCAPE] @ e_e
+    assert s.v_source == pytest.approx(v_g) and s.v_target == pytest.approx(v_e)
+    assert s.delta_v == pytest.approx(v_g - v_e)
+    # the escape point is beside the box, and the patch flown toward it was checked FREE
+    assert abs(s.reference_W[1]) > 0.5 or abs(s.reference_W[2] - 1.5) > 0.5
+    assert patch is not None
+    assert np.linalg.norm(patch.p_W[-1] - s.reference_W) < np.linalg.norm(p0 - s.reference_W)
+
+
+@pytest.mark.parametrize("goal_y", [-12.0, 8.0, 15.0])
+def test_out_of_view_rollouts_are_discarded_without_a_mode_change(goal_y: float) -> None:
+    pl = _planner()
+    goal = Goal(0.5, goal_y, 1.5)  # straight sideways: the shield leaves the image
+    st = pl.initial_state(_vs(0.0), goal)
+    st2, patch, events = pl.step(st, _vs(1.0), _render((0, 0, 1.5)), None)
+    assert patch is None
+    assert st2.mode is Mode.GOAL and st2.switches == 0
+    assert not any(isinstance(e, ModeSwitch) for e in events)
+    assert any(isinstance(e, PatchDiscarded) and e.reason is DiscardReason.OUT_OF_VIEW for e in events)
+
+
+def test_no_admissible_patch_for_the_timeout_is_stuck() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), Goal(0.5, 10.0, 1.5))
+    frame = _render((0, 0, 1.5))
+    t = 0.0
+    while st.outcome is Outcome.RUNNING and t < 20.0:
+        t += 0.5
+        st, patch, events = pl.step(st, _vs(t), frame, None)
+        assert patch is None
+    assert st.outcome is Outcome.STUCK
+    assert t == pytest.approx(CFG.stuck_timeout_s)
+    stuck = [e for e in events if isinstance(e, Stuck)]
+    assert stuck and stuck[0].reason is StuckReason.NO_ADMISSIBLE_PATCH
+
+
+def test_a_wall_across_the_path_ends_stuck_not_in_a_crash() -> None:
+    # thesis Fig. 5.13: no escape point within reach, the vehicle brakes and holds
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    frame = _render((0, 0, 1.5), wall_x=2.0)
+    st, patch, events = pl.step(st, _vs(0.0), frame, _qe(0.0, (0.3, 0, 1.5), (1.0, 0, 0)))
+    assert patch is None
+    assert any(isinstance(e, PatchDiscarded) and e.reason is DiscardReason.NO_ESCAPE for e in events)
+    st, _, events = pl.step(st, _vs(CFG.stuck_timeout_s), frame, None)
+    assert st.outcome is Outcome.STUCK
+
+
+def test_no_progress_for_the_timeout_is_stuck() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    frame = _render((0, 0, 1.5))
+    far = _qe(100.0, (1, 0, 1.5), (1, 0, 0))  # the queue is long: no patch needed
+    st, _, _ = pl.step(st, _vs(CFG.stuck_timeout_s - 0.1), frame, far)
+    assert st.outcome is Outcome.RUNNING
+    st, _, events = pl.step(st, _vs(CFG.stuck_timeout_s), frame, far)
+    assert st.outcome is Outcome.STUCK
+    assert [e.reason for e in events if isinstance(e, Stuck)] == [StuckReason.NO_PROGRESS]
+
+
+def test_a_flight_past_an_obstacle_reaches_the_goal_with_clearance() -> None:
+    """Lockstep with a perfect tracker: the vehicle sits on the queued plan."""
+    box = ((5.0, 0.0, 1.5), (0.5, 1.0, 4.0))
+    pl = _planner()
+    p = np.array([0.0, 0.0, 1.5])
+    st = pl.initial_state(_vs(0.0, p), GOAL)
+    queue: Trajectory | None = None
+    t, path, switches = 0.0, [], []
+    while t < 30.0 and st.outcome is Outcome.RUNNING:
+        v = np.zeros(3)
+        if queue is not None:
+            i = min(int(np.searchsorted(queue.t_s, t)), len(queue) - 1)
+            p, v = queue.p_W[i], (queue.v_W[i] if i < len(queue) - 1 else np.zeros(3))
+        frame = _render(p, boxes=[box])
+        qe = None if queue is None or queue.t_s[-1] < t else queue.end()
+        st, patch, events = pl.step(st, _vs(t, p, v), frame, qe)
+        switches += [e for e in events if isinstance(e, ModeSwitch)]
+        if patch is not None:
+            queue = patch if qe is None else Trajectory.concat([queue, patch])
+        path.append(p.copy())
+        t += 1 / 30
+    assert st.outcome is Outcome.SUCCESS
+    assert [(s.source, s.target) for s in switches][0] == (Mode.GOAL, Mode.ESCAPE)
+    assert switches[-1].target is Mode.DONE
+    path = np.array(path)
+    beside = path[np.abs(path[:, 0] - 5.0) <= 0.25 + 0.17]
+    assert len(beside) and np.all(np.abs(beside[:, 1]) >= 0.5 + 0.17)  # body radius clear of the box
