@@ -1,0 +1,380 @@
+"""``depthpilot bench stream``: setpoint period jitter at the receiving autopilot.
+
+Three processes, as in flight:
+
+* **receiver** (``python -m app.bench.stream receiver``): a minimal MAVLink
+  autopilot (pymavlink): it sends PX4 heartbeats so that MAVSDK finds it, and
+  timestamps every SET_POSITION_TARGET_LOCAL_NED with the kernel's receive time
+  (``SO_TIMESTAMPNS``), so its own scheduling does not enter the numbers. (The fake
+  PX4 polls its socket every physics tick, 4 ms, which would quantise them.)
+* **camera** (``python -m app.bench.stream camera``): renders 640x360 depth frames
+  of a seeded 40-obstacle field at 30 Hz (app.sim.camera) along a straight line at
+  1 m/s, and publishes them on ZMQ in the wire format.
+* **this process**: the real runtime path: :class:`MavsdkVehicle` (mavsdk 4) ->
+  :class:`SetpointStreamer` at T_s, fed by the hybrid planner stepped on every depth
+  frame received by :class:`ZmqDepthSource`, the planner in the event loop's default
+  executor (as the supervisor runs it). The planner's vehicle state is the frame's
+  pose at capture moving at 1 m/s (the receiver has no physics).
+
+Jitter is ``|period - T_s|`` between consecutive setpoints as received. MAVSDK
+re-sends the last setpoint itself when none came for 50 ms; such re-sends are
+counted (``mavsdk_resends``) and would cap the receiver's ``max_gap_ms``, so the
+streamer's own send-side numbers are reported too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import select
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from app.errors import DepthpilotError
+
+__all__ = ["run", "receiver_main", "camera_main"]
+
+_READY = "ready"
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_MSG_SET_POSITION_TARGET_LOCAL_NED = 84
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# --------------------------------------------------------------------------- receiver
+
+
+def receiver_main(port: int) -> int:
+    """Be an autopilot for MAVSDK on ``udpin://127.0.0.1:port``; time its setpoints.
+
+    Runs until stdin closes, then prints one JSON line: ``{"t_s": [...], "x": [...]}``
+    (kernel receive times in seconds, and the north coordinate of each setpoint).
+    """
+    from pymavlink.dialects.v20 import common as mavlink
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    peer = ("127.0.0.1", port)
+    enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    dec = mavlink.MAVLink(None)
+    dec.robust_parsing = True
+    stop = threading.Event()
+
+    def wait_stdin() -> None:
+        sys.stdin.read()
+        stop.set()
+
+    threading.Thread(target=wait_stdin, daemon=True).start()
+    custom_hold = (4 << 16) | (3 << 24)  # PX4 AUTO.LOITER
+    times: list[float] = []
+    xs: list[float] = []
+    next_hb = 0.0
+    print(_READY, flush=True)
+    while not stop.is_set():
+        now = time.monotonic()
+        if now >= next_hb:
+            hb = mavlink.MAVLink_heartbeat_message(
+                mavlink.MAV_TYPE_QUADROTOR,
+                mavlink.MAV_AUTOPILOT_PX4,
+                mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                custom_hold,
+                mavlink.MAV_STATE_STANDBY,
+                3,
+            )
+            sock.sendto(hb.pack(enc), peer)
+            next_hb = now + 0.5
+        ready, _, _ = select.select([sock], [], [], 0.1)
+        if not ready:
+            continue
+        data, anc, _, _ = sock.recvmsg(4096, socket.CMSG_SPACE(16))
+        t_rx = time.time()
+        for level, kind, payload in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
+                sec, nsec = struct.unpack("qq", payload[:16])
+                t_rx = sec + nsec * 1e-9
+        for msg in dec.parse_buffer(data) or []:
+            if msg.get_msgId() == _MSG_SET_POSITION_TARGET_LOCAL_NED:
+                times.append(t_rx)
+                xs.append(float(msg.x))
+    print(json.dumps({"t_s": times, "x": xs}), flush=True)
+    return 0
+
+
+# --------------------------------------------------------------------------- camera
+
+
+def camera_main(url: str, rate_hz: float = 30.0, speed_m_s: float = 1.0) -> int:
+    """Publish rendered depth frames on ``url`` at ``rate_hz`` until SIGTERM."""
+    from app.config import BoxSpec, CameraConfig, RandomFieldSpec, WorldConfig
+    from app.perception.camera import CameraModel
+    from app.sim.camera import DepthPublisher, DepthRenderer
+    from app.sim.world import World
+
+    cfg = CameraConfig()
+    world_cfg = WorldConfig(
+        # a back wall inside the camera's 12 m range, so the planner sees a closed scene
+        obstacles=(BoxSpec(center_W_m=(11.0, 0.0, 4.0), size_m=(0.5, 40.0, 8.0)),),
+        random_fields=(
+            RandomFieldSpec(
+                seed=7,
+                count=40,
+                kinds=("cylinder", "box"),
+                radius_range_m=(0.2, 0.4),
+                region_min_W_m=(3.0, -5.0),
+                region_max_W_m=(10.0, 5.0),
+            ),
+        ),
+    )
+    world = World.from_config(world_cfg, start_W=(0.0, 0.0, 1.5), goal_W=(20.0, 0.0, 1.5))
+    renderer = DepthRenderer(CameraModel.from_config(cfg), world, cfg, seed=3)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    period_s = 1.0 / rate_hz
+    with DepthPublisher(url) as pub:
+        print(_READY, flush=True)
+        t0 = time.monotonic()
+        k = 0
+        while not stop.is_set():
+            t = t0 + k * period_s
+            delay = t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            x = (speed_m_s * (t - t0)) % 8.0  # fly the field again and again
+            p_W = np.array([x, 0.0, 1.5])
+            pub.publish(renderer.frame(np.eye(3), p_W, stamp_s=time.monotonic(), seq=k))
+            k += 1
+    return 0
+
+
+# --------------------------------------------------------------------------- bench
+
+
+def machine_floor(duration_s: float, t_s_s: float) -> dict[str, float]:
+    """Jitter of a bare ``time.sleep`` deadline loop: what this machine allows.
+
+    Nothing of depthpilot runs in it; when its p99 is above the target, so is
+    everyone's (a loaded or virtualised host deschedules the process).
+    """
+    from app.runtime.streamer import jitter_summary
+
+    t0 = time.monotonic()
+    times = []
+    for k in range(1, int(duration_s / t_s_s) + 1):
+        delay = t0 + k * t_s_s - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        times.append(time.monotonic())
+    return jitter_summary(times, t_s_s)
+
+
+
+def _spawn(args: list[str]) -> subprocess.Popen[str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.bench.stream", *args],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    assert proc.stdout is not None
+    line = proc.stdout.readline().strip()
+    if line != _READY:
+        proc.kill()
+        raise DepthpilotError(f"bench helper {args[0]} did not start (said {line!r})")
+    return proc
+
+
+async def _fly(
+    mavlink_url: str, depth_url: str, duration_s: float, t_s_s: float, spin_s: float, plan: bool
+) -> dict[str, Any]:
+    from app.config import PlannerConfig, ShieldConfig, VehicleConfig
+    from app.perception.camera import CameraModel
+    from app.planning.hybrid import HybridPlanner
+    from app.planning.protocol import Goal
+    from app.runtime.depth import ZmqDepthSource
+    from app.runtime.streamer import SetpointStreamer, TrajectoryQueue, hold_sample
+    from app.runtime.vehicle import MavsdkVehicle
+    from app.state import VehicleState
+
+    vcfg = VehicleConfig()
+    pcfg = PlannerConfig(t_s_s=t_s_s)
+    camera = CameraModel.from_config(vcfg.camera)
+    planner = HybridPlanner(pcfg, camera, ShieldConfig())
+    goal = Goal(20.0, 0.0, 1.5)
+
+    vehicle = MavsdkVehicle(mavlink_url, connect_timeout_s=15.0)
+    depth = ZmqDepthSource(depth_url)
+    await vehicle.connect()
+    await depth.start()
+    loop = asyncio.get_running_loop()
+    queue = TrajectoryQueue()
+    streamer = SetpointStreamer(vehicle, queue, t_s_s, pcfg.limits.a_max_m_s2, spin_s=spin_s)
+    p0 = np.array([0.0, 0.0, 1.5])
+    step_ms: list[float] = []
+    patches = 0
+    stream_task = asyncio.create_task(streamer.run(hold_sample(time.monotonic(), p0, 0.0)))
+    try:
+        state = None
+        t_end = time.monotonic() + duration_s
+        while time.monotonic() < t_end:
+            frame = await depth.next_frame(timeout_s=1.0)
+            if frame is None or not plan:
+                continue
+            vs = VehicleState(
+                stamp_s=time.monotonic(),
+                p_W=frame.p_WB_W.copy(),
+                v_W=np.array([1.0, 0.0, 0.0]),
+                R_WB=frame.R_WB.copy(),
+                armed=True,
+                link_up=True,
+            )
+            if state is None:
+                state = planner.initial_state(vs, goal)
+            t0 = time.perf_counter()
+            state, patch, _ = await loop.run_in_executor(
+                None, planner.step, state, vs, frame, queue.end_sample()
+            )
+            step_ms.append((time.perf_counter() - t0) * 1e3)
+            if patch is not None:
+                queue.push(patch)
+                patches += 1
+            if state.outcome.name != "RUNNING":
+                state = None  # start over toward the goal: this is a load, not a mission
+    finally:
+        stream_task.cancel()
+        try:
+            await stream_task
+        except asyncio.CancelledError:
+            pass
+        await depth.close()
+        await vehicle.close()
+    st = streamer.stats
+    return {
+        "send": streamer.jitter(),
+        "sent": vehicle.setpoints_sent,
+        "plan_ticks": st.plan_ticks,
+        "brake_ticks": st.brake_ticks,
+        "hold_ticks": st.hold_ticks,
+        "missed_ticks": st.missed_ticks,
+        "patches": patches,
+        "planner_steps": len(step_ms),
+        "planner_step_p50_ms": float(np.percentile(step_ms, 50)) if step_ms else None,
+        "planner_step_p99_ms": float(np.percentile(step_ms, 99)) if step_ms else None,
+        "depth_frames_accepted": depth.stats.accepted,
+        "depth_frames_superseded": depth.stats.superseded,
+        "depth_frames_stale": depth.stats.stale,
+        "depth_frames_malformed": depth.stats.malformed,
+    }
+
+
+def run(
+    quick: bool = False, switch_interval_s: float = 0.0005, spin_s: float = 0.0, plan: bool = True
+) -> dict[str, Any]:
+    """Measure the setpoint stream at the receiver while planning on 30 Hz depth.
+
+    Parameters
+    ----------
+    quick : bool
+        5 s of streaming instead of 20 s.
+    switch_interval_s : float
+        ``sys.setswitchinterval`` while measuring: how long the planner's executor
+        thread may hold the GIL before the streamer gets it (Python's default 5 ms
+        would be the jitter floor). The supervisor should set the same.
+    spin_s : float
+        The streamer's busy-wait before each deadline (0: plain asyncio sleep).
+    plan : bool
+        Run the planner on the frames (False: depth is received, nothing planned;
+        the baseline that shows what planning costs the stream).
+    """
+    from app.runtime.streamer import jitter_summary
+
+    duration_s = 5.0 if quick else 20.0
+    t_s_s = 0.02
+    udp_port = _free_port(socket.SOCK_DGRAM)
+    depth_url = f"tcp://127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    floor = machine_floor(2.0 if quick else 5.0, t_s_s)
+    old_interval = sys.getswitchinterval()
+    receiver = _spawn(["receiver", "--port", str(udp_port)])
+    camera = None
+    try:
+        camera = _spawn(["camera", "--url", depth_url])
+        sys.setswitchinterval(switch_interval_s)
+        flown = asyncio.run(_fly(f"udpin://127.0.0.1:{udp_port}", depth_url, duration_s, t_s_s, spin_s, plan))
+    finally:
+        sys.setswitchinterval(old_interval)
+        if camera is not None:
+            camera.terminate()
+            camera.wait(timeout=10)
+        out, _ = receiver.communicate(input="", timeout=30)
+    got = json.loads(out.strip().splitlines()[-1])
+    t_rx = np.asarray(got["t_s"], dtype=float)
+    if t_rx.size < 10:
+        raise DepthpilotError(f"the receiver heard only {t_rx.size} setpoints")
+    rx = jitter_summary(t_rx, t_s_s)
+    send = flown.pop("send")
+    target_ok = rx["period_jitter_p99_ms"] <= 2.0 and rx["max_gap_ms"] <= 3 * t_s_s * 1e3
+    return {
+        "t_s_ms": t_s_s * 1e3,
+        "duration_s": duration_s,
+        "period_jitter_p50_ms": rx["period_jitter_p50_ms"],
+        "period_jitter_p99_ms": rx["period_jitter_p99_ms"],
+        "period_jitter_max_ms": rx["period_jitter_max_ms"],
+        "max_gap_ms": rx["max_gap_ms"],
+        "mean_period_ms": rx["mean_period_ms"],
+        "received": int(t_rx.size),
+        "mavsdk_resends": int(t_rx.size) - int(flown["sent"]),
+        "send_jitter_p50_ms": send["period_jitter_p50_ms"],
+        "send_jitter_p99_ms": send["period_jitter_p99_ms"],
+        "send_max_gap_ms": send["max_gap_ms"],
+        "machine_sleep_jitter_p50_ms": floor["period_jitter_p50_ms"],
+        "machine_sleep_jitter_p99_ms": floor["period_jitter_p99_ms"],
+        "machine_sleep_max_gap_ms": floor["max_gap_ms"],
+        "switch_interval_ms": switch_interval_s * 1e3,
+        "spin_ms": spin_s * 1e3,
+        "planning": plan,
+        **flown,
+        "target": "jitter p99 <= 2 ms and max gap <= 3 T_s",
+        "target_met": bool(target_ok),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry of the helper processes (``receiver``, ``camera``) and of a bench run."""
+    p = argparse.ArgumentParser(prog="python -m app.bench.stream")
+    sub = p.add_subparsers(dest="what", required=True)
+    r = sub.add_parser("receiver")
+    r.add_argument("--port", type=int, required=True)
+    c = sub.add_parser("camera")
+    c.add_argument("--url", required=True)
+    c.add_argument("--rate-hz", type=float, default=30.0)
+    b = sub.add_parser("bench")
+    b.add_argument("--quick", action="store_true")
+    b.add_argument("--switch-interval-ms", type=float, default=0.5)
+    b.add_argument("--spin-ms", type=float, default=0.0)
+    b.add_argument("--no-plan", action="store_true")
+    args = p.parse_args(argv)
+    if args.what == "receiver":
+        return receiver_main(args.port)
+    if args.what == "camera":
+        return camera_main(args.url, args.rate_hz)
+    print(json.dumps(run(args.quick, args.switch_interval_ms * 1e-3, args.spin_ms * 1e-3, not args.no_plan)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
