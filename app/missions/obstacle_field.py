@@ -1,0 +1,147 @@
+"""Cross an obstacle field to the goal plane x = x_g (thesis sections 5.3, 5.4).
+
+Take off, fly to the start point, then hand control to the planner the mission
+names (``planner.kind``: the hybrid automaton of chapter 4, or the APF baseline of
+section 5.5) behind :class:`app.planning.protocol.Planner`: on every step it gets
+the latest telemetry, depth frame and queue end and returns a checked patch that
+is queued as it is. When the planner reports SUCCESS (goal plane reached at rest)
+the vehicle hovers and lands; STUCK (thesis Fig. 5.13) hovers and lands too.
+
+The report carries the outcome, the time from the planner's start to the goal,
+the flown path length, the number of mode switches and the stability-check values
+``V_1(x_s) - V_2(x_s)`` of every switch (eq. 4.13).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from app.config import ObstacleFieldMission
+from app.missions.base import (
+    Command,
+    Event,
+    Observation,
+    Outcome,
+    Phase,
+    PhasedMission,
+    Queue,
+    RunResult,
+    min_jerk_trajectory,
+    move_duration_s,
+)
+from app.perception.camera import CameraModel
+from app.planning import Goal, make_planner
+from app.planning.protocol import CollisionPredicted, GoalReached, ModeSwitch, Outcome as PlannerOutcome, PatchDiscarded, Stuck
+
+__all__ = ["ObstacleField", "ObstacleFieldState"]
+
+SETTLE_S = 1.0  # hover at the start before the planner takes over
+
+
+@dataclass(frozen=True, eq=False)
+class ObstacleFieldState:
+    """Inner state: the planner's state and the bookkeeping of the report."""
+
+    to_start_end_s: float = 0.0
+    planner_state: Any = None
+    planner_t0_s: float = math.nan
+    goal_t_s: float = math.nan
+    mode_switches: int = 0
+    stability_checks: tuple[float, ...] = ()
+    predicted_collisions: int = 0
+    discarded_patches: int = 0
+    patches: int = 0
+    stuck_reason: str | None = None
+
+
+class ObstacleField(PhasedMission[ObstacleFieldState]):
+    """The obstacle-field mission (see the module docstring)."""
+
+    def __init__(self, cfg: ObstacleFieldMission, planner: Any | None = None) -> None:
+        super().__init__(cfg.takeoff_altitude_m, cfg.timeout_s, cfg.planner.t_s_s)
+        self.cfg = cfg
+        self.goal = Goal.from_mission(cfg)
+        self.start_W = np.array([cfg.start_W_m[0], cfg.start_W_m[1], cfg.cruise_altitude_m])
+        self.planner = planner if planner is not None else make_planner(
+            cfg.planner, CameraModel.from_config(cfg.vehicle.camera), cfg.vehicle.shield
+        )
+
+    def begin(self, obs: Observation) -> tuple[ObstacleFieldState, tuple[Command, ...]]:
+        p_h = np.asarray(obs.vehicle.p_W, dtype=float)
+        lim = self.cfg.planner.limits
+        dur = move_duration_s(float(np.linalg.norm(self.start_W - p_h)), lim.v_max_m_s, lim.a_max_m_s2)
+        move = min_jerk_trajectory(obs.t_s + self.t_s_s, p_h, self.start_W, dur, self.t_s_s, obs.vehicle.yaw_rad, 0.0)
+        st = ObstacleFieldState(to_start_end_s=float(move.t_s[-1]) + SETTLE_S)
+        return st, (Queue(move, replace=True), Event("obstacle_field", {"step": "to_start", "start_W": self.start_W.tolist()}))
+
+    def run(
+        self, st: ObstacleFieldState, obs: Observation
+    ) -> tuple[ObstacleFieldState, tuple[Command, ...], Phase, RunResult | None]:
+        if st.planner_state is None:
+            if obs.t_s < st.to_start_end_s:
+                return st, (), Phase.TO_START, None
+            ps = self.planner.initial_state(obs.vehicle, self.goal)
+            st = replace(st, planner_state=ps, planner_t0_s=obs.t_s)
+            return st, (Event("obstacle_field", {"step": "planner", "planner": self.cfg.planner.kind.value}),), Phase.RUNNING, None
+
+        ps, patch, events = self.planner.step(st.planner_state, obs.vehicle, obs.frame, obs.queue_end)
+        st = replace(st, planner_state=ps)
+        cmds: list[Command] = []
+        for ev in events:
+            if isinstance(ev, ModeSwitch):
+                st = replace(st, mode_switches=st.mode_switches + 1, stability_checks=st.stability_checks + (float(ev.delta_v),))
+                cmds.append(
+                    Event(
+                        "mode_switch",
+                        {
+                            "source": ev.source.value,
+                            "target": ev.target.value,
+                            "x_s": ev.x_s,
+                            "v_source": ev.v_source,
+                            "v_target": ev.v_target,
+                            "delta_v": ev.delta_v,
+                            "reference_W": ev.reference_W,
+                        },
+                    )
+                )
+            elif isinstance(ev, CollisionPredicted):
+                st = replace(st, predicted_collisions=st.predicted_collisions + 1)
+                cmds.append(Event("collision_check", {"result": "collision", "mode": ev.mode.value, "index": ev.index, "q_W": ev.q_W}))
+            elif isinstance(ev, PatchDiscarded):
+                st = replace(st, discarded_patches=st.discarded_patches + 1)
+                cmds.append(Event("patch_discarded", {"mode": ev.mode.value, "reason": ev.reason.value}))
+            elif isinstance(ev, GoalReached):
+                st = replace(st, goal_t_s=float(ev.stamp_s))
+                cmds.append(Event("goal_reached", {"p_W": ev.p_W}))
+            elif isinstance(ev, Stuck):
+                st = replace(st, stuck_reason=ev.reason.value)
+                cmds.append(Event("stuck", {"reason": ev.reason.value, "since_s": ev.since_s}))
+        if patch is not None:
+            st = replace(st, patches=st.patches + 1)
+            cmds.append(Queue(patch, replace=True))
+        outcome = ps.outcome
+        if outcome is PlannerOutcome.SUCCESS:
+            if math.isnan(st.goal_t_s):
+                st = replace(st, goal_t_s=obs.t_s)
+            return st, tuple(cmds), Phase.RUNNING, RunResult(Outcome.SUCCESS, {})
+        if outcome is PlannerOutcome.STUCK:
+            return st, tuple(cmds), Phase.RUNNING, RunResult(Outcome.STUCK, {"reason": f"planner stuck: {st.stuck_reason}"})
+        return st, tuple(cmds), Phase.RUNNING, None
+
+    def extra_report(self, inner: ObstacleFieldState | None) -> dict[str, Any]:
+        out: dict[str, Any] = {"planner": self.cfg.planner.kind.value, "goal_x_m": self.cfg.goal_x_m}
+        if inner is None:
+            out.update(mode_switches=0, stability_checks=[], time_to_goal_s=None)
+            return out
+        out["mode_switches"] = inner.mode_switches
+        out["stability_checks"] = [round(v, 4) for v in inner.stability_checks]
+        out["stability_ok"] = all(v >= 0 for v in inner.stability_checks)
+        out["time_to_goal_s"] = None if math.isnan(inner.goal_t_s) else round(inner.goal_t_s - inner.planner_t0_s, 3)
+        out["predicted_collisions"] = inner.predicted_collisions
+        out["discarded_patches"] = inner.discarded_patches
+        out["patches"] = inner.patches
+        return out

@@ -1,0 +1,26 @@
+# Obstacle field (thesis sections 5.3 and 5.4): cross a dense random field to the
+# goal plane x = 20 m with the hybrid planner (set `planner: {kind: apf}` for the
+# artificial-potential-field baseline of section 5.5).
+#
+# The straight line from the start to the goal plane collides with the field (see
+# worlds/dense_field.yaml); the planner switches to ESCAPE in front of each obstacle
+# and back to GOAL at the escape point.
+#
+#   depthpilot check missions/obstacle_field.yaml
+#   depthpilot run missions/obstacle_field.yaml
+mission: obstacle_field
+name: dense field, hybrid planner
+world: worlds/dense_field.yaml
+takeoff_altitude_m: 1.5
+timeout_s: 180.0
+start_W_m: [0.0, 0.0, 1.5]
+goal_x_m: 20.0
+goal_y_m: 0.0
+cruise_altitude_m: 1.5
+geofence_min_W_m: [-5.0, -10.0, 0.0]
+geofence_max_W_m: [30.0, 10.0, 8.0]
+planner:
+  kind: hybrid
+  t_s_s: 0.02          # setpoints at 50 Hz
+  t_h_s: 1.0           # T_h: the patch kept
+  t_safety_s: 0.9      # T_safety: the checked tail to brake in

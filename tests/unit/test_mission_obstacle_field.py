@@ -1,0 +1,108 @@
+"""Obstacle-field mission: the planner slot, mode switches, stability checks, outcomes.
+
+The planner here is a scripted stand-in behind the Planner protocol (flies straight
+to the goal plane, reports one GOAL->ESCAPE->GOAL pair of switches): the mission's
+own logic is under test, not the hybrid planner's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from app.config import ObstacleFieldMission, PlannerKind, load_mission
+from app.missions import make_mission
+from app.missions.base import Outcome
+from app.missions.obstacle_field import ObstacleField
+from app.planning import ApfPlanner, HybridPlanner
+from app.planning.protocol import Mode, ModeSwitch, Outcome as POutcome, Stuck, StuckReason
+from app.planning.trajectory import Trajectory
+from test_mission_figure_eight import fly
+
+
+@dataclass(frozen=True)
+class _S:
+    outcome: POutcome = POutcome.RUNNING
+    switched: int = 0
+    t0: float = 0.0
+
+
+class ScriptedPlanner:
+    """Queues 1 s straight patches at 1 m/s toward x_g; two switches on the way."""
+
+    def __init__(self, goal_x_m: float, stuck_at_x_m: float | None = None) -> None:
+        self.goal_x_m = goal_x_m
+        self.stuck_at_x_m = stuck_at_x_m
+
+    def initial_state(self, vehicle_state, goal):
+        return _S(t0=vehicle_state.stamp_s)
+
+    def step(self, state, vs, frame, queue_end):
+        if state.outcome is not POutcome.RUNNING:
+            return state, None, ()
+        x = float(vs.p_W[0])
+        events = ()
+        if state.switched < 2 and x > 2.0 + 2.0 * state.switched:
+            src, dst = (Mode.GOAL, Mode.ESCAPE) if state.switched == 0 else (Mode.ESCAPE, Mode.GOAL)
+            events = (ModeSwitch(vs.stamp_s, src, dst, np.zeros(6), 3.0, 1.0 + state.switched, 2.0 - state.switched, np.zeros(3)),)
+            state = replace(state, switched=state.switched + 1)
+        if self.stuck_at_x_m is not None and x > self.stuck_at_x_m:
+            return replace(state, outcome=POutcome.STUCK), None, (Stuck(vs.stamp_s, StuckReason.NO_PROGRESS, vs.stamp_s),)
+        if abs(x - self.goal_x_m) < 0.3 and np.linalg.norm(vs.v_W) < 0.2:
+            return replace(state, outcome=POutcome.SUCCESS), None, events
+        if queue_end is not None and queue_end.t_s - vs.stamp_s > 0.5:
+            return state, None, events
+        start = queue_end if queue_end is not None else None
+        p0 = np.asarray(start.p_W if start is not None else vs.p_W, dtype=float)
+        t0 = (start.t_s if start is not None else vs.stamp_s) + 0.02
+        n = 50
+        t = t0 + 0.02 * np.arange(n)
+        remaining = self.goal_x_m - p0[0]
+        speed = float(np.clip(remaining, 0.0, 1.0))
+        p = p0 + np.outer(np.arange(1, n + 1) * 0.02 * speed, [1.0, 0.0, 0.0])
+        v = np.tile([speed, 0.0, 0.0], (n, 1))
+        return state, Trajectory(t, p, v, np.zeros((n, 3)), np.zeros(n)), events
+
+
+def _cfg(**kw) -> ObstacleFieldMission:
+    return ObstacleFieldMission(mission="obstacle_field", goal_x_m=8.0, takeoff_altitude_m=1.5, **kw)
+
+
+def test_reaching_the_goal_plane_reports_switches_and_stability_checks():
+    cfg = _cfg()
+    finish, _, log = fly(ObstacleField(cfg, planner=ScriptedPlanner(cfg.goal_x_m)), t_max_s=60.0)
+    assert finish is not None and finish.outcome is Outcome.SUCCESS
+    r = finish.report
+    assert r["mode_switches"] == 2
+    assert r["stability_checks"] == [2.0, 1.0] and r["stability_ok"] is True
+    assert 6.0 < r["time_to_goal_s"] < 20.0
+    assert r["path_length_m"] == pytest.approx(1.5 + 8.0 + 1.5, abs=1.2)  # climb, crossing, descent
+    assert 7.7 <= max(p[0] for p in log["p"]) <= 9.0  # reached the plane (PX4 overshoots a little)
+    assert [e[2]["target"] for e in log["events"] if e[1] == "mode_switch"] == ["escape", "goal"]
+
+
+def test_a_stuck_planner_ends_in_stuck_after_landing():
+    cfg = _cfg()
+    finish, _, log = fly(ObstacleField(cfg, planner=ScriptedPlanner(cfg.goal_x_m, stuck_at_x_m=3.0)), t_max_s=60.0)
+    assert finish is not None and finish.outcome is Outcome.STUCK
+    assert "no_progress" in finish.report["reason"]
+    assert log["p"][-1][2] < 0.3  # it landed before finishing
+
+
+@pytest.mark.parametrize("kind, cls", [(PlannerKind.HYBRID, HybridPlanner), (PlannerKind.APF, ApfPlanner)])
+def test_the_planner_is_the_one_the_mission_names(kind, cls):
+    cfg = load_mission("missions/obstacle_field.yaml")
+    cfg = cfg.model_copy(update={"planner": cfg.planner.model_copy(update={"kind": kind})})
+    assert isinstance(make_mission(cfg).planner, cls)
+
+
+def test_obstacle_field_yaml_straight_line_to_the_goal_collides():
+    from app.sim.world import World
+
+    cfg = load_mission("missions/obstacle_field.yaml")
+    world = World.from_config(cfg.world, cfg.start_W_m, (cfg.goal_x_m, cfg.goal_y_m, cfg.cruise_altitude_m))
+    start = np.array([cfg.start_W_m[0], cfg.start_W_m[1], cfg.cruise_altitude_m])
+    goal = np.array([cfg.goal_x_m, cfg.goal_y_m, cfg.cruise_altitude_m])
+    assert not world.segment_clear(start, goal, cfg.vehicle.body_radius_m)
