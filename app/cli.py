@@ -41,6 +41,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="depthpilot", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
+    r = sub.add_parser("run", help="fly a mission (on the built-in simulator unless --connect)")
+    r.add_argument("mission", metavar="MISSION.yaml")
+    r.add_argument("--connect", metavar="URL", default=None,
+                   help="MAVSDK URL of the autopilot, e.g. udpin://0.0.0.0:14540 (PX4 SITL);"
+                   " default: start the built-in simulator")
+    r.add_argument("--depth", metavar="SOURCE", default=None,
+                   help="depth source: tcp://HOST:PORT (ZMQ) or replay:FILE (default: the simulator's camera)")
+    r.add_argument("--world", metavar="FILE.yaml", default=None, help="world file replacing the mission's world")
+    r.add_argument("--log", metavar="DIR", default=None, help="run directory (default runs/<time>-<mission>)")
+    r.add_argument("--record", action="store_true", help="record depth frames to DIR/depth.rec for replay")
+    r.add_argument("--json", action="store_true", help="progress to stderr; the last stdout line is the JSON result")
+    r.add_argument("--boot-delay", type=float, default=None, metavar="S",
+                   help="built-in simulator: arming is rejected this long after boot (PX4-like default 4.5 s)")
+    r.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="built-in simulator fault (see depthpilot sim --help); repeatable")
+
     c = sub.add_parser("check", help="validate a mission, vehicle or world YAML file")
     c.add_argument("files", nargs="+", metavar="FILE.yaml")
 
@@ -49,10 +65,31 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--t-s", type=float, default=None, help="override the setpoint period T_s, seconds")
     a.add_argument("--json", action="store_true", help="print one JSON object")
 
+    pl = sub.add_parser("plot", help="PNGs of a run directory's flight log")
+    pl.add_argument("run_dir", metavar="RUN_DIR")
+    pl.add_argument("--out", metavar="DIR", default=None, help="output directory (default: RUN_DIR)")
+
     b = sub.add_parser("bench", help="benchmarks; print JSON")
     b.add_argument("what", choices=sorted(BENCHES))
     b.add_argument("--json", action="store_true", help="print only the JSON object")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+
+    s = sub.add_parser("sim", help="the simulator: fake PX4 (MAVLink/UDP) + depth camera (ZMQ)")
+    s.add_argument("sim_mode", nargs="?", choices=["camera"],
+                   help="camera: only the depth camera, following a real autopilot's pose")
+    s.add_argument("--world", metavar="FILE.yaml", help="world (or mission) file")
+    s.add_argument("--mavlink", metavar="URL", default=None,
+                   help="udpout://HOST:PORT or udpin://HOST:PORT (default udpout://127.0.0.1:14540;"
+                   " camera mode: udpin://0.0.0.0:14550)")
+    s.add_argument("--depth", metavar="URL", default="tcp://127.0.0.1:5600", help="ZMQ PUB address of depth frames")
+    s.add_argument("--no-camera", action="store_true", help="no depth camera")
+    s.add_argument("--status", metavar="FILE.json", help="write the run's status (collisions, clearance) here")
+    s.add_argument("--boot-delay", type=float, default=4.5, metavar="S", help="arming rejected this long after boot")
+    s.add_argument("--param", action="append", metavar="NAME=VALUE", help="PX4 parameter at boot (repeatable)")
+    s.add_argument("--fault", action="append", metavar="SPEC",
+                   help="loss=F, latency=S, cut=AT:DUR, arming-denied, gps-loss=AT:DUR (repeatable)")
+    s.add_argument("--faults", metavar="FILE.yaml", help="fault file (see docs/simulator.md)")
+    s.add_argument("--seed", type=int, default=0, help="camera noise seed")
 
     return p
 
@@ -65,6 +102,23 @@ def _print_result(result: dict[str, Any], as_json: bool) -> None:
 
 
 def _dispatch(args: argparse.Namespace) -> int:
+    if args.command == "run":
+        from app.launch import RunArgs, run_command
+
+        sim_args: tuple[str, ...] = tuple(x for f in args.fault for x in ("--fault", f))
+        return run_command(
+            RunArgs(
+                mission=args.mission,
+                connect=args.connect,
+                depth=args.depth,
+                world=args.world,
+                log_dir=args.log,
+                record=args.record,
+                json=args.json,
+                sim_args=sim_args,
+                boot_delay_s=args.boot_delay,
+            )
+        )
     if args.command == "check":
         from app.config import check_file
 
@@ -76,10 +130,20 @@ def _dispatch(args: argparse.Namespace) -> int:
 
         _print_result(analyze_command(config_path=args.config, t_s_s=args.t_s), args.json)
         return 0
+    if args.command == "plot":
+        from app.flightlog.plot import plot_run
+
+        for path in plot_run(args.run_dir, args.out):
+            print(path)
+        return 0
     if args.command == "bench":
         result = _load(BENCHES[args.what])(quick=args.quick)
         _print_result(result, args.json)
         return 0
+    if args.command == "sim":
+        from app.sim.server import sim_command
+
+        return sim_command(args)
     raise DepthpilotError(f"unknown command {args.command!r}")
 
 

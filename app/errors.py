@@ -81,3 +81,7 @@ class FlightLogError(DepthpilotError):
 
 class MissionAborted(DepthpilotError):
     """The mission was aborted by the operator or a failsafe."""
+
+
+class SimulationError(DepthpilotError):
+    """A simulator query is malformed (e.g. a point that is not a 3-vector)."""

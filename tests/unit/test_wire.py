@@ -13,7 +13,7 @@ from app.config import CameraConfig
 from app.errors import DepthFrameError
 from app.frames import rotation_zxy
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.wire import WIRE_FORMAT, decode_depth, encode_depth
+from app.perception.wire import NO_RETURN_M, WIRE_FORMAT, decode_depth, encode_depth
 
 
 def _camera(w: int = 64, h: int = 36) -> CameraModel:
@@ -142,12 +142,16 @@ def test_round_trip_property_any_size_encoding_and_attitude(w, h, seed, enc, ang
     cam = CameraModel(w, h, 50.0, 51.0, (w - 1) / 2, (h - 1) / 2)
     rng = np.random.default_rng(seed)
     d = rng.uniform(0.0, 20.0, size=(h, w)).astype(np.float32)
+    d[rng.random((h, w)) < 0.1] = rng.uniform(60.0, 1e5)  # far returns, some past 16UC1's limit
+    d[rng.random((h, w)) < 0.05] = NO_RETURN_M
     d[rng.random((h, w)) < 0.2] = np.nan
     f = DepthFrame(d, 1.0, rotation_zxy(*angles), rng.normal(size=3), cam, seq=seed)
     g = decode_depth(encode_depth(f, enc))
+    # 16UC1 clamps at NO_RETURN_M (65535 mm) and rounds to the millimetre
+    expected = d if enc == "32FC1" else np.minimum(d, np.float32(NO_RETURN_M))
     tol = 0.0 if enc == "32FC1" else 0.0005 + 1e-5
     both = ~np.isnan(g.depth_m)
-    assert np.all(np.abs(g.depth_m[both] - d[both]) <= tol)
+    assert np.all(np.abs(g.depth_m[both] - expected[both]) <= tol)
     # a pixel decodes invalid only if it was invalid or rounds to 0 mm
     lost = np.isnan(g.depth_m) & ~np.isnan(d)
     assert np.all(d[lost] < (0.0005 if enc == "16UC1" else 1e-30))
@@ -170,11 +174,41 @@ def test_encode_refuses_unknown_encoding():
         encode_depth(_frame(), "8UC1")  # type: ignore[arg-type]
 
 
-def test_16uc1_marks_depth_beyond_65_m_invalid():
+def test_no_return_is_65_535_m_beyond_any_range_and_the_largest_16uc1_depth():
+    assert NO_RETURN_M == 65.535 and np.rint(np.float32(NO_RETURN_M) * 1000.0) == np.iinfo(np.uint16).max
+    assert NO_RETURN_M > _frame().camera.max_range_m
+
+
+@pytest.mark.parametrize("far_m", [NO_RETURN_M, 65.5356, 70.0, 1e6, float(np.finfo(np.float32).max)])
+def test_16uc1_clamps_depth_beyond_65_535_m_to_65535_and_decodes_as_no_return(far_m):
     f = _frame()
-    f.depth_m[2, 2] = 70.0
-    raw = np.frombuffer(encode_depth(f, "16UC1")[1], dtype="<u2").reshape(36, 64)
-    assert raw[2, 2] == 0
+    f.depth_m[2, 2] = far_m
+    parts = encode_depth(f, "16UC1")
+    raw = np.frombuffer(parts[1], dtype="<u2").reshape(36, 64)
+    assert raw[2, 2] == 65535
+    g = decode_depth(parts)
+    assert g.depth_m[2, 2] == np.float32(NO_RETURN_M) and g.depth_m[2, 2] > g.camera.max_range_m
+    # its neighbours are untouched
+    valid = f.depth_m > 0
+    valid[2, 2] = False
+    assert np.nanmax(np.abs(g.depth_m[valid] - f.depth_m[valid])) <= 0.0005 + 1e-5
+
+
+def test_16uc1_keeps_finite_depth_beyond_range_below_65_535_m_to_the_millimetre():
+    f = _frame()
+    f.depth_m[2, 2] = 30.0  # beyond range_m.max = 12: "free up to the range", kept as sent
+    f.depth_m[3, 3] = 65.534
+    g = decode_depth(encode_depth(f, "16UC1"))
+    assert g.depth_m[2, 2] == pytest.approx(30.0, abs=1e-5)
+    assert g.depth_m[3, 3] == pytest.approx(65.534, abs=1e-5)
+
+
+@pytest.mark.parametrize("far_m", [NO_RETURN_M, 70.0, 1e6])
+def test_32fc1_carries_no_return_and_any_finite_far_depth_exactly(far_m):
+    f = _frame()
+    f.depth_m[2, 2] = far_m
+    g = decode_depth(encode_depth(f, "32FC1"))
+    assert g.depth_m[2, 2] == np.float32(far_m) and not np.isnan(g.depth_m[2, 2])
 
 
 # --------------------------------------------------------------------------- decoder refusals
