@@ -10,7 +10,7 @@ on hand-made cases in tests/unit/test_collision.py.
 from __future__ import annotations
 
 import numpy as np
-from conftest import Box, Wall, render_depth
+from depth_scenes import Box, Wall, render_depth
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import Box, Wall, make_frame, render_depth
+from depth_scenes import Box, Wall, make_frame, render_depth
 
 from app.config import ShieldConfig
 from app.errors import DepthFrameError, PerceptionError

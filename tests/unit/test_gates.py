@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import Box, GateFrame, Wall, make_frame, render_depth
+from depth_scenes import Box, GateFrame, Wall, make_frame, render_depth
 
 from app.errors import PerceptionError
 from app.frames import rotation_zxy
