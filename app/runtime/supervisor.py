@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Protocol
@@ -52,6 +53,13 @@ from app.runtime.streamer import SetpointStreamer, TrajectoryQueue, hold_sample
 from app.state import FlightMode, LandedState
 
 __all__ = ["FlightLogSink", "RunReport", "Supervisor"]
+
+
+def _first_error(exc: BaseException) -> BaseException:
+    """The first leaf of a (nested) exception group, or ``exc`` itself."""
+    while isinstance(exc, BaseExceptionGroup) and exc.exceptions:
+        exc = exc.exceptions[0]
+    return exc
 
 log = logging.getLogger(__name__)
 
@@ -112,6 +120,9 @@ class Supervisor:
         no new patch and the streamer brakes to a hold when the queue runs dry).
     telemetry_timeout_s : float
         Telemetry older than this in flight ends the run (failsafe).
+    switch_interval_s : float
+        Python's thread switch interval while flying: how long the mission step's
+        worker thread may hold the interpreter before the streamer runs.
     """
 
     def __init__(
@@ -125,6 +136,7 @@ class Supervisor:
         tick_hz: float = 30.0,
         depth_max_age_s: float = 0.25,
         telemetry_timeout_s: float = 1.5,
+        switch_interval_s: float = 0.0005,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.cfg = mission_cfg
@@ -135,6 +147,7 @@ class Supervisor:
         self.tick_hz = float(tick_hz)
         self.depth_max_age_s = float(depth_max_age_s)
         self.telemetry_timeout_s = float(telemetry_timeout_s)
+        self.switch_interval_s = float(switch_interval_s)
         self.clock = clock
         planner = mission_cfg.planner
         self.queue = TrajectoryQueue()
@@ -146,6 +159,7 @@ class Supervisor:
         )
         self.mission = make_mission(mission_cfg)
         self._stream_task: asyncio.Task[None] | None = None
+        self._tg: asyncio.TaskGroup | None = None
         self._offboard = False
         self.step_ms: list[float] = []
         self._last_progress_s = -math.inf
@@ -182,6 +196,8 @@ class Supervisor:
     async def run(self) -> RunReport:
         """Connect, fly the mission to its end, land; return the report."""
         t0 = self.clock()
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval, self.switch_interval_s))
         try:
             await self.vehicle.connect()
             self.progress("autopilot connected; waiting for health")
@@ -194,13 +210,16 @@ class Supervisor:
         except asyncio.CancelledError:
             await self._safe_stop("interrupted")
             return RunReport(Outcome.ABORTED, self.clock() - t0, {}, "interrupted")
-        except DepthpilotError as err:
-            self.progress(f"error: {err}")
-            await self._safe_stop(str(err))
-            return RunReport(Outcome.ERROR, self.clock() - t0, {}, str(err))
-        except Exception as err:  # a bug must still land the vehicle
-            log.exception("supervisor failure")
-            msg = f"internal error: {type(err).__name__}: {err}"
+        except BaseException as exc:  # a failed task, or a bug: the vehicle must still land
+            err = _first_error(exc)
+            if isinstance(err, (KeyboardInterrupt, SystemExit)):
+                await self._safe_stop("interrupted")
+                raise
+            if isinstance(err, DepthpilotError):
+                msg = str(err)
+            else:
+                log.error("supervisor failure", exc_info=err)
+                msg = f"internal error: {type(err).__name__}: {err}"
             self.progress(f"error: {msg}")
             await self._safe_stop(msg)
             return RunReport(Outcome.ERROR, self.clock() - t0, {}, msg)
@@ -208,17 +227,32 @@ class Supervisor:
             await self._stop_streaming()
             if self.depth is not None:
                 await self.depth.close()
+            sys.setswitchinterval(switch_interval)
 
     async def _fly(self) -> Finish:
+        """The task group: mission loop (in the body), watchdog, and the streamer once started."""
+        async with asyncio.TaskGroup() as tg:
+            self._tg = tg
+            watchdog = tg.create_task(self._watchdog(), name="watchdog")
+            try:
+                finish = await self._mission_loop()
+            finally:
+                watchdog.cancel()
+                await self._stop_streaming()
+        return finish
+
+    async def _mission_loop(self) -> Finish:
         state = self.mission.initial_state()
         period_s = 1.0 / self.tick_hz
         next_tick = self.clock()
         while True:
-            self._check_stream_task()
             obs = self._observe()
             self._log_observation(obs)
             t_step = time.perf_counter()
-            state, commands = self.mission.step(state, obs)
+            # the pure step (planning, gate detection) runs in a worker thread so the
+            # streamer's deadlines are served while it computes; with the switch
+            # interval lowered it can hold the interpreter for at most ~0.5 ms
+            state, commands = await asyncio.to_thread(self.mission.step, state, obs)
             self.step_ms.append((time.perf_counter() - t_step) * 1e3)
             if len(self.step_ms) > 100_000:
                 del self.step_ms[:50_000]
@@ -227,7 +261,6 @@ class Supervisor:
                 if finish is not None:
                     return finish
             self._report_progress(state, obs)
-            self._watchdogs(obs)
             next_tick += period_s
             delay = next_tick - self.clock()
             if delay < 0:
@@ -248,19 +281,14 @@ class Supervisor:
         remaining = 0.0 if end is None else max(0.0, end.t_s - now)
         return Observation(now, self.vehicle.state, frame, end, remaining)
 
-    def _watchdogs(self, obs: Observation) -> None:
-        v = obs.vehicle
-        if self._offboard and obs.t_s - v.stamp_s > self.telemetry_timeout_s:
-            raise VehicleError(
-                f"telemetry stale for {obs.t_s - v.stamp_s:.1f} s (link lost?)"
-            )
-
-    def _check_stream_task(self) -> None:
-        task = self._stream_task
-        if task is not None and task.done() and not task.cancelled():
-            exc = task.exception()
-            if exc is not None:
-                raise exc
+    async def _watchdog(self) -> None:
+        """Ends the flight when telemetry goes stale while offboard (link lost)."""
+        while True:
+            await asyncio.sleep(0.1)
+            v = self.vehicle.state
+            age_s = self.clock() - v.stamp_s
+            if self._offboard and age_s > self.telemetry_timeout_s:
+                raise VehicleError(f"telemetry stale for {age_s:.1f} s (link lost?)")
 
     def _report_progress(self, state: Any, obs: Observation) -> None:
         phase = getattr(getattr(state, "phase", None), "value", "?")
@@ -335,7 +363,8 @@ class Supervisor:
         # the vehicle primes the stream itself (PX4 switches only after ~1 s of
         # setpoints) and confirms the mode; the streamer takes over at once
         await self.vehicle.start_offboard(initial.p_W, initial.v_W, initial.a_W, initial.yaw_rad)
-        self._stream_task = asyncio.create_task(self.streamer.run(initial), name="streamer")
+        assert self._tg is not None, "offboard starts inside the flight's task group"
+        self._stream_task = self._tg.create_task(self.streamer.run(initial), name="streamer")
         self._offboard = True
         self.progress("offboard confirmed by the autopilot's mode")
 
