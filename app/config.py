@@ -176,12 +176,59 @@ class LimitsConfig(_Model):
 
 
 class EscapeConfig(_Model):
-    """Escape-point search (thesis section 3.3)."""
+    """Escape-point search (thesis section 3.3) and how the ESCAPE mode is left.
 
-    directions: Literal[4, 8] = 4
+    The defaults are the extended search that crosses dense fields (8 directions,
+    several planes, candidates ranked toward the goal line, a memory of escape points
+    that failed, ESCAPE left as soon as the path to the goal is free). The thesis's
+    own search is the preset :meth:`thesis`; in a mission YAML::
+
+        planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
+                           margin_steps: 0, margin_planes: 0, exit_when_goal_free: false}}
+    """
+
+    directions: Literal[4, 8] = 8
     step_m: PosFloat = 0.25  # d_l
     reach_m: PosFloat = 3.0
     plane_ahead_m: NonNegFloat = 0.3
+    # search planes: the first plane_ahead_m beyond the colliding point, each further
+    # one plane_step_m beyond the previous (1: the thesis's single plane)
+    planes: Annotated[int, Field(ge=1, le=8)] = 4
+    plane_step_m: PosFloat = 0.5
+    # candidates are ranked by d + goal_line_weight * (in-plane distance from the goal
+    # line y = y_g, z = z_g), dimensionless; 0 ranks the closest first (the thesis)
+    goal_line_weight: NonNegFloat = 0.5
+    # an escape point abandoned in the last memory_s seconds (its path collided before
+    # it was reached) pushes candidates within memory_radius_m of it behind all others
+    # (0 s: no memory)
+    memory_s: NonNegFloat = 10.0
+    memory_radius_m: PosFloat = 0.4
+    # a candidate counts only if the next margin_steps candidates beyond it, in its
+    # direction and plane, are FREE too: d_l * margin_steps of free space beside the
+    # escape point, so that a marginal pass does not end in front of the obstacle
+    margin_steps: Annotated[int, Field(ge=0, le=4)] = 1
+    # ... and only if the same candidates in the next margin_planes planes are FREE:
+    # free space plane_step_m * margin_planes ahead of the point where the vehicle may
+    # come to rest, for the autopilot's overshoot (0: the thesis)
+    margin_planes: Annotated[int, Field(ge=0, le=4)] = 1
+    # FREE candidates whose rollouts are collision-checked per escape search
+    max_rollouts: Annotated[int, Field(ge=1, le=32)] = 6
+    # ESCAPE -> GOAL also when the GOAL rollout from the planned state is FREE, not only
+    # at the escape point at about zero velocity (the thesis's guard)
+    exit_when_goal_free: bool = True
+
+    @classmethod
+    def thesis(cls) -> "EscapeConfig":
+        """The thesis's search: 4 directions, one plane, closest first, stop at the point."""
+        return cls(
+            directions=4,
+            planes=1,
+            goal_line_weight=0.0,
+            memory_s=0.0,
+            margin_steps=0,
+            margin_planes=0,
+            exit_when_goal_free=False,
+        )
 
 
 class ApfConfig(_Model):

@@ -4,7 +4,12 @@
 #
 # The straight line from the start to the goal plane collides with the field (see
 # worlds/dense_field.yaml); the planner switches to ESCAPE in front of each obstacle
-# and back to GOAL at the escape point.
+# and back to GOAL as soon as the checked GOAL rollout is free (or at the escape
+# point at rest). The default escape search (8 directions, 4 planes, ranked toward
+# the goal line, with margins and a memory of dead ends) crosses this field; the
+# thesis's 4-direction search gets stuck in it (Fig. 5.13). To fly the thesis's:
+#   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
+#                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml
 #   depthpilot run missions/obstacle_field.yaml

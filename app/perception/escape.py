@@ -6,7 +6,28 @@ y-z plane ``plane_ahead_m`` ahead of it, at distances ``d_l, 2 d_l, ...`` up to
 same distances along unit diagonals). All candidates are checked in one batch (their
 shields overlap heavily, which the checker's per-frame table makes cheap) and the
 closest FREE one wins; equal distances are resolved in the order of
-:class:`EscapeDirection` (up, down, left, right, then the diagonals).
+:class:`EscapeDirection` (up, down, left, right, then the diagonals). That is the
+thesis's search (``EscapeConfig.thesis()``).
+
+Extensions, each off in the thesis preset:
+
+* ``planes`` > 1 repeats the layout in further planes, ``plane_step_m`` apart: a point
+  further ahead is reached with more forward and less sideways motion, which keeps the
+  path in the camera's view when the vehicle is already close to the obstacle;
+* ``goal_line_weight`` w ranks candidates by ``d + w * e`` with ``e`` the in-plane
+  distance from the goal line (y = y_g, z = z_g), so that, of two ways around an
+  obstacle, the one back toward the goal is tried first;
+* ``margin_steps`` m admits a FREE candidate only when the m candidates beyond it
+  (same plane and direction) are FREE too: the escape point then has ``m d_l`` of
+  free space on its far side, and a pass that was only just clear in one frame does
+  not become a collision, and a stop in front of the obstacle, in the next;
+  ``margin_planes`` likewise asks for the same candidate in the next planes, free
+  space ahead of the point for the autopilot's overshoot when it stops there;
+* remembered escape points (``memory``, the ones whose path failed) push candidates
+  within ``memory_radius_m`` of them behind all others: the search does not lead back
+  into the pocket it just left.
+
+Ties keep the order of the layout: nearer plane first, then distance, then direction.
 """
 
 from __future__ import annotations
@@ -22,7 +43,7 @@ from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 
-__all__ = ["EscapeDirection", "EscapeResult", "escape_candidates", "find_escape"]
+__all__ = ["EscapeDirection", "EscapeResult", "escape_candidates", "free_with_margin", "rank_candidates", "find_escape"]
 
 
 class EscapeDirection(enum.IntEnum):
@@ -68,22 +89,23 @@ class EscapeResult:
 
 
 def escape_candidates(q_collision_W: ArrayLike, cfg: EscapeConfig) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
-    """All candidate points of a search, in the order they are preferred.
+    """All candidate points of a search, in layout order.
 
     Parameters
     ----------
     q_collision_W : (3,) float
         The colliding point in F_W, metres.
     cfg : EscapeConfig
-        Directions (4 or 8), step d_l, reach and the plane offset.
+        Directions (4 or 8), step d_l, reach, the plane offset and the planes.
 
     Returns
     -------
-    points_W : (K * D, 3) float
-        Candidates, nearest ring first, metres in F_W.
-    directions : (K * D,) int
+    points_W : (P * K * D, 3) float
+        Candidates, metres in F_W: plane by plane (nearest first), in each plane ring
+        by ring (nearest first), in each ring in :class:`EscapeDirection` order.
+    directions : (P * K * D,) int
         :class:`EscapeDirection` of each.
-    distances_m : (K * D,) float
+    distances_m : (P * K * D,) float
         In-plane distance of each from the collision point.
     """
     q = np.asarray(q_collision_W, dtype=float)
@@ -93,19 +115,103 @@ def escape_candidates(q_collision_W: ArrayLike, cfg: EscapeConfig) -> tuple[NDAr
     if n_steps < 1:
         raise PerceptionError(f"escape reach_m {cfg.reach_m} is shorter than one step_m {cfg.step_m}")
     n_dirs = cfg.directions
-    dist = cfg.step_m * np.repeat(np.arange(1, n_steps + 1, dtype=float), n_dirs)
-    dirs = np.tile(np.arange(n_dirs), n_steps)
+    ring = cfg.step_m * np.repeat(np.arange(1, n_steps + 1, dtype=float), n_dirs)
+    ring_dirs = np.tile(np.arange(n_dirs), n_steps)
+    ahead = cfg.plane_ahead_m + cfg.plane_step_m * np.arange(cfg.planes, dtype=float)
+    dist = np.tile(ring, cfg.planes)
+    dirs = np.tile(ring_dirs, cfg.planes)
     pts = np.empty((dist.size, 3))
-    pts[:, 0] = q[0] + cfg.plane_ahead_m
+    pts[:, 0] = q[0] + np.repeat(ahead, ring.size)
     pts[:, 1] = q[1] + dist * _DIRS_YZ[dirs, 0]
     pts[:, 2] = q[2] + dist * _DIRS_YZ[dirs, 1]
     return pts, dirs, dist
 
 
+def free_with_margin(states: NDArray[np.int8], cfg: EscapeConfig) -> NDArray[np.bool_]:
+    """Which candidates are usable: FREE, and so are their margins.
+
+    The margin of a candidate is the ``margin_steps`` candidates beyond it (same plane
+    and direction) and the same candidate in the ``margin_planes`` planes after its
+    own.
+
+    Parameters
+    ----------
+    states : (P * K * D,) int8
+        :class:`CollisionState` of the candidates of :func:`escape_candidates`, in
+        their layout order.
+    cfg : EscapeConfig
+        The layout (planes, reach, step, directions) and the margins.
+
+    Returns
+    -------
+    (P * K * D,) bool
+        Candidates whose margin would lie outside the layout are never usable with a
+        margin: what lies there was not checked.
+    """
+    n_steps = int(np.floor(cfg.reach_m / cfg.step_m + 1e-9))
+    free = (np.asarray(states) == CollisionState.FREE).reshape(cfg.planes, n_steps, cfg.directions)
+    ok = free.copy()
+    for j in range(1, cfg.margin_steps + 1):
+        ok[:, : n_steps - j] &= free[:, j:]
+        ok[:, n_steps - j :] = False
+    for j in range(1, cfg.margin_planes + 1):
+        ok[: cfg.planes - j] &= free[j:]
+        ok[cfg.planes - j :] = False
+    return ok.reshape(-1)
+
+
+def rank_candidates(
+    points_W: NDArray[np.float64],
+    distances_m: NDArray[np.float64],
+    cfg: EscapeConfig,
+    goal_yz_m: ArrayLike | None = None,
+    memory_W: NDArray[np.float64] | None = None,
+) -> NDArray[np.int64]:
+    """The order in which candidates are preferred (a permutation of their indices).
+
+    Parameters
+    ----------
+    points_W : (N, 3) float
+        Candidates from :func:`escape_candidates`, metres in F_W.
+    distances_m : (N,) float
+        Their in-plane distances from the collision point, metres.
+    cfg : EscapeConfig
+        ``goal_line_weight`` and ``memory_radius_m``.
+    goal_yz_m : (2,) float, optional
+        The goal line (y_g, z_g) in F_W, metres; without it, or with a zero weight,
+        the closest candidate comes first (the thesis).
+    memory_W : (M, 3) float, optional
+        Escape points to stay away from, metres in F_W.
+
+    Returns
+    -------
+    (N,) int
+        Candidate indices, best first; a stable sort, so ties keep the layout order.
+    """
+    score = np.asarray(distances_m, dtype=float).copy()
+    if goal_yz_m is not None and cfg.goal_line_weight > 0.0:
+        g = np.asarray(goal_yz_m, dtype=float)
+        if g.shape != (2,) or not np.isfinite(g).all():
+            raise PerceptionError(f"goal_yz_m must be a finite 2-vector, got {goal_yz_m!r}")
+        score += cfg.goal_line_weight * np.hypot(points_W[:, 1] - g[0], points_W[:, 2] - g[1])
+    if memory_W is not None and len(memory_W):
+        m = np.asarray(memory_W, dtype=float).reshape(-1, 3)
+        d2 = ((points_W[:, None, :] - m[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+        # behind every candidate that is not remembered, in their own order
+        score = score + np.where(d2 <= cfg.memory_radius_m**2, score.max() + 1.0, 0.0)
+    # rounding: equal distances computed along different paths must tie exactly
+    return np.argsort(np.round(score, 9), kind="stable")
+
+
 def find_escape(
-    checker: CollisionChecker, frame: DepthFrame, q_collision_W: ArrayLike, cfg: EscapeConfig
+    checker: CollisionChecker,
+    frame: DepthFrame,
+    q_collision_W: ArrayLike,
+    cfg: EscapeConfig,
+    goal_yz_m: ArrayLike | None = None,
+    memory_W: NDArray[np.float64] | None = None,
 ) -> EscapeResult | None:
-    """The closest FREE escape point around a colliding point, or None within reach.
+    """The best FREE escape point around a colliding point, or None within reach.
 
     Parameters
     ----------
@@ -115,16 +221,20 @@ def find_escape(
     q_collision_W : (3,) float
         The colliding point in F_W, metres.
     cfg : EscapeConfig
+    goal_yz_m, memory_W : optional
+        See :func:`rank_candidates`; without them the closest FREE candidate wins.
 
     Returns
     -------
     EscapeResult or None
-        None when no candidate within ``reach_m`` is FREE (OUT_OF_VIEW candidates do
-        not count: the camera cannot vouch for them).
+        None when no candidate within ``reach_m`` is FREE with its margin
+        (:func:`free_with_margin`; OUT_OF_VIEW candidates do not count: the camera
+        cannot vouch for them).
     """
     pts, dirs, dist = escape_candidates(q_collision_W, cfg)
     states = checker.check(frame, pts)
-    free = np.flatnonzero(states == CollisionState.FREE)
+    order = rank_candidates(pts, dist, cfg, goal_yz_m, memory_W)
+    free = order[free_with_margin(states, cfg)[order]]
     if free.size == 0:
         return None
     k = int(free[0])

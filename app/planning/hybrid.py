@@ -9,19 +9,29 @@
 * f: GOAL and ESCAPE run their saturated LQR closed loop toward their reference
   (:mod:`app.planning.lqr`, :mod:`app.planning.patches`); DONE has none (hold).
 * Inv(GOAL): no collision predicted and not at the goal plane at rest;
-  Inv(ESCAPE): not at the escape point at rest.
+  Inv(ESCAPE): not at the escape point at rest, and (with
+  ``escape.exit_when_goal_free``) the GOAL rollout from the planned state not FREE.
 * E and G:
   - GOAL -> ESCAPE when a collision is predicted in the rollout;
   - ESCAPE -> GOAL at the escape point (within ``goal_tolerance_m``) at about zero
-    velocity (speed <= ``stop_speed_m_s``);
+    velocity (speed <= ``stop_speed_m_s``): the thesis's guard;
+  - ESCAPE -> GOAL (an extension, ``escape.exit_when_goal_free``): the GOAL rollout
+    from the planned state is checked FREE, so the way on to the goal is open and
+    the vehicle need not stop at the escape point; that rollout is the patch flown;
   - GOAL -> DONE at the goal plane ``|x - x_g| <= goal_tolerance_m`` at about zero
     velocity.
-  - ESCAPE -> ESCAPE (an extension): a collision predicted on the way to the escape
-    point searches again from the new collision point.
+  - ESCAPE -> ESCAPE (an extension): no admissible rollout toward the escape point
+    (a collision predicted on the way, or the way left the view while the GOAL
+    rollout collides) searches again from the new collision point; an escape point
+    whose way collided is remembered for ``escape.memory_s`` as a dead end.
 * R: GOAL -> ESCAPE (and ESCAPE -> ESCAPE) resets the reference to the escape point
-  found by the search of section 3.3 from the colliding sample (among its FREE
-  candidates, in its order, the first one whose rollout is FREE too); ESCAPE -> GOAL resets
-  it to the goal aim point.
+  found by the search of section 3.3 from the colliding sample (among its usable
+  candidates, in its ranking, the first one whose rollout is FREE too; see
+  :mod:`app.perception.escape` for the ranking and margins); ESCAPE -> GOAL resets it
+  to the goal aim point.
+
+With ``EscapeConfig.thesis()`` every extension is off and the automaton is the
+thesis's.
 
 A rollout that leaves the camera's view (OUT_OF_VIEW) is discarded without a mode
 change (section 4.1). Guards are evaluated on the planned state: at the start of a
@@ -47,7 +57,7 @@ from app.config import PlannerConfig, ShieldConfig
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
-from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates
+from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
 from app.planning.lqr import LawMode, design
 from app.planning.patches import Rollout, RolloutEngine, check_rollout, check_rollouts
 from app.planning.protocol import (
@@ -71,9 +81,6 @@ from app.state import VehicleState
 __all__ = ["HybridState", "HybridPlanner", "Mode", "Outcome"]
 
 _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
-# FREE escape candidates whose rollouts are tried before giving up on a patch: bounds
-# the cost of an escape cycle (one rollout + one batch check each)
-_ESCAPE_TRIES = 6
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,6 +108,10 @@ class HybridState:
         The checked-but-not-kept T_safety tail of the last accepted rollout, when it
         continues the queue (queued instead of braking if the next rollout is
         discarded).
+    memory : tuple of (float, (3,) ndarray)
+        Escape points abandoned because the way to them collided, with the time
+        they were abandoned (seconds): the search ranks candidates near them last
+        for ``escape.memory_s``.
     """
 
     mode: Mode
@@ -113,6 +124,7 @@ class HybridState:
     last_progress_s: float
     switches: int = 0
     tail: Trajectory | None = None
+    memory: tuple[tuple[float, NDArray[np.float64]], ...] = ()
 
 
 def _finite3(name: str, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -273,19 +285,45 @@ class HybridPlanner:
             events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_FRAME))
             return self._stuck_check(state, now, None, events)
 
-        rollout = self.engine.rollout(_LAW[state.mode], t0, p0, v0, state.reference_W)
-        verdict = check_rollout(self.checker, frame, rollout)
-        if verdict.state is CollisionState.OUT_OF_VIEW:
-            events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
-            return self._discarded(state, now, t0, events, out_of_view=True)
-        if verdict.state is CollisionState.COLLISION:
-            assert verdict.index is not None
-            q_c = rollout.p_W[verdict.index]
-            events.append(CollisionPredicted(now, state.mode, verdict.index, q_c.copy()))
-            found = self._escape(frame, q_c, t0, p0, v0)
-            if found is None:
-                events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_ESCAPE))
-                return self._discarded(state, now, t0, events)
+        # f: the active law's rollout; from ESCAPE, the GOAL rollout first (its guard)
+        plans: list[tuple[Mode, NDArray[np.float64]]] = []
+        if state.mode is Mode.ESCAPE and self.cfg.escape.exit_when_goal_free:
+            plans.append((Mode.GOAL, state.goal.p_W))
+        plans.append((state.mode, state.reference_W))
+        rollouts = [self.engine.rollout(_LAW[m], t0, p0, v0, ref) for m, ref in plans]
+        verdicts = check_rollouts(self.checker, frame, rollouts)
+        free = [i for i, v in enumerate(verdicts) if v.state is CollisionState.FREE]
+        if free:
+            mode, ref = plans[free[0]]
+            rollout = rollouts[free[0]]
+            if mode is not state.mode:
+                # G(ESCAPE -> GOAL), path form: the way on to the goal is checked FREE
+                events.append(self._switch(now, state, Mode.GOAL, x0, state.goal.p_W))
+                state = replace(
+                    state, mode=Mode.GOAL, reference_W=state.goal.p_W, escape=None, switches=state.switches + 1
+                )
+        else:
+            # the active law's collision decides where to search; else the GOAL one's
+            hit = next((i for i in reversed(range(len(plans))) if verdicts[i].state is CollisionState.COLLISION), None)
+            if hit is None:
+                events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
+                return self._discarded(state, now, t0, events, out_of_view=True)
+            index = verdicts[hit].index
+            assert index is not None
+            q_c = rollouts[hit].p_W[index]
+            events.append(CollisionPredicted(now, plans[hit][0], index, q_c.copy()))
+            memory = self._recall(state, now)
+            if state.mode is Mode.ESCAPE and verdicts[-1].state is CollisionState.COLLISION:
+                # the way to this escape point is blocked: remember it as a dead end
+                memory = memory + ((now, state.reference_W.copy()),)
+            state = replace(state, memory=memory)
+            found = self._escape(frame, q_c, t0, p0, v0, state)
+            own_out_of_view = verdicts[-1].state is CollisionState.OUT_OF_VIEW
+            if found is None or (found[1] is None and state.mode is Mode.ESCAPE):
+                # no way out found now; in ESCAPE keep the escape point already held
+                reason = DiscardReason.NO_ESCAPE if found is None else DiscardReason.COLLISION
+                events.append(PatchDiscarded(now, state.mode, reason))
+                return self._discarded(state, now, t0, events, out_of_view=own_out_of_view)
             esc, escape_rollout = found
             # G fired (GOAL -> ESCAPE, or ESCAPE -> ESCAPE); R resets the reference
             events.append(self._switch(now, state, Mode.ESCAPE, x0, esc.point_W))
@@ -311,6 +349,11 @@ class HybridPlanner:
 
     # ------------------------------------------------------------------ helpers
 
+    def _recall(self, state: HybridState, now: float) -> tuple[tuple[float, NDArray[np.float64]], ...]:
+        """The remembered dead-end escape points younger than ``escape.memory_s``."""
+        keep_s = self.cfg.escape.memory_s
+        return tuple(m for m in state.memory if now - m[0] < keep_s)
+
     def _escape(
         self,
         frame: DepthFrame,
@@ -318,20 +361,26 @@ class HybridPlanner:
         t0_s: float,
         p0_W: NDArray[np.float64],
         v0_W: NDArray[np.float64],
+        state: HybridState,
     ) -> tuple[EscapeResult, Rollout | None] | None:
         """The escape point (section 3.3) and, when one is admissible, its rollout.
 
-        The candidates of the search are taken in its order of preference (nearest
-        ring first); the first FREE one is the thesis's escape point. The path to it
-        matters too: the ESCAPE law flies straight at it and may clip the obstacle's
-        corner, so the first ``_ESCAPE_TRIES`` FREE candidates are rolled out and the
-        first whose whole rollout is FREE wins. When none is, the nearest FREE
-        candidate is returned with no rollout (the automaton still switches; the
-        patch is discarded). None when no candidate is FREE.
+        The candidates of the search are checked in one batch and ranked
+        (:func:`~app.perception.escape.rank_candidates`: closest first in the thesis
+        preset; toward the goal line and away from remembered dead ends otherwise);
+        the first FREE one is the thesis's escape point. The path to it matters too:
+        the ESCAPE law flies straight at it and may clip the obstacle's corner, so the
+        first ``escape.max_rollouts`` FREE candidates are rolled out (the best one
+        alone first, the others in one batch check only when it fails) and the first
+        whose whole rollout is FREE wins. When none is, the best FREE candidate is
+        returned with no rollout. None when no candidate is FREE.
         """
-        pts, dirs, dist = escape_candidates(q_collision_W, self.cfg.escape)
+        ecfg = self.cfg.escape
+        pts, dirs, dist = escape_candidates(q_collision_W, ecfg)
         states = self.checker.check(frame, pts)
-        free = np.flatnonzero(states == CollisionState.FREE)
+        memory_W = np.array([m[1] for m in state.memory]).reshape(-1, 3) if state.memory else None
+        order = rank_candidates(pts, dist, ecfg, state.goal.p_W[1:], memory_W)
+        free = order[free_with_margin(states, ecfg)[order]]
         if free.size == 0:
             return None
 
@@ -343,11 +392,12 @@ class HybridPlanner:
                 checked=int(pts.shape[0]),
             )
 
-        tries = free[:_ESCAPE_TRIES]
-        rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k]) for k in tries]
-        for k, rollout, verdict in zip(tries, rollouts, check_rollouts(self.checker, frame, rollouts)):
-            if verdict.state is CollisionState.FREE:
-                return result(int(k)), rollout
+        tries = free[: ecfg.max_rollouts]
+        for batch in (tries[:1], tries[1:]):
+            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k]) for k in batch]
+            for k, rollout, verdict in zip(batch, rollouts, check_rollouts(self.checker, frame, rollouts)):
+                if verdict.state is CollisionState.FREE:
+                    return result(int(k)), rollout
         return result(int(free[0])), None
 
     def _keep(self, state: HybridState, rollout: Rollout) -> int:

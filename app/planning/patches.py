@@ -301,7 +301,8 @@ def check_rollout(checker: CollisionChecker, frame: DepthFrame, rollout: Rollout
     surroundings, which no camera of this field of view can show whole and which the
     previous patch's T_safety tail was checked through from an earlier frame: they are
     skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
-    (psi_y / 2, psi_z / 2) of the vehicle's position at capture.
+    (psi_y / 2, psi_z / 2) of the vehicle's position at capture or of the rollout's
+    start (the queued end: checked, from an earlier frame, with the patch it ends).
 
     Parameters
     ----------
@@ -325,8 +326,16 @@ def check_rollouts(checker: CollisionChecker, frame: DepthFrame, rollouts: list[
     sh = checker.shield
     off = p_all - frame.p_WB_W
     # ... and that stay in front of the vehicle: within half a shield of where it was
-    # at capture, sideways and vertically, so that a sideways move is never flown blind
-    ahead_all = (np.abs(off[:, 1]) <= 0.5 * sh.psi_y_m) & (np.abs(off[:, 2]) <= 0.5 * sh.psi_z_m)
+    # at capture, or of the rollout's start (the queued end, checked with the patch
+    # that ends there), sideways and vertically, so that a sideways move is never
+    # flown blind (the autopilot lags the plan by tenths of a metre in a turn, which
+    # would otherwise make every rollout from the queued end leave the view)
+    p_start = np.concatenate([np.broadcast_to(r.p_W[0], r.p_W.shape) for r in rollouts])
+    off0 = p_all - p_start
+    half_y, half_z = 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m
+    ahead_all = ((np.abs(off[:, 1]) <= half_y) & (np.abs(off[:, 2]) <= half_z)) | (
+        (np.abs(off0[:, 1]) <= half_y) & (np.abs(off0[:, 2]) <= half_z)
+    )
     blind_all = (states_all == CollisionState.OUT_OF_VIEW) & (z_all < near_field_m) & ahead_all
     out: list[RolloutCheck] = []
     start = 0

@@ -4,19 +4,24 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import Box, Wall, make_frame, render_depth
+from depth_scenes import Box, Wall, make_frame, render_depth
 
 from app.config import EscapeConfig
 from app.errors import PerceptionError
 from app.perception import CollisionChecker, CollisionState, EscapeDirection, find_escape
-from app.perception.escape import escape_candidates
+from app.perception.escape import escape_candidates, free_with_margin, rank_candidates
 from app.perception.reference import reference_check
 
 P0 = np.array([0.0, 0.0, 1.5])
+THESIS = EscapeConfig.thesis()
+
+
+def _thesis(**update) -> EscapeConfig:
+    return THESIS.model_copy(update=update)
 
 
 def test_candidates_step_outward_in_a_plane_ahead_of_the_collision_point() -> None:
-    cfg = EscapeConfig(directions=4, step_m=0.5, reach_m=1.0, plane_ahead_m=0.3)
+    cfg = _thesis(directions=4, step_m=0.5, reach_m=1.0, plane_ahead_m=0.3)
     pts, dirs, dist = escape_candidates(np.array([2.0, 0.0, 1.5]), cfg)
     np.testing.assert_allclose(
         pts,
@@ -36,7 +41,7 @@ def test_escape_goes_left_past_the_edge_of_a_wall_that_blocks_everything_else(sm
     checker = CollisionChecker(small_camera, shield)
     q = np.array([2.8, 0.0, 1.5])
     assert checker.check_point(frame, q) == CollisionState.COLLISION
-    cfg = EscapeConfig(step_m=0.25, reach_m=2.0, plane_ahead_m=0.0)
+    cfg = _thesis(step_m=0.25, reach_m=2.0, plane_ahead_m=0.0)
     res = find_escape(checker, frame, q, cfg)
     assert res is not None and res.direction == EscapeDirection.LEFT
     # the closest: its shield's right edge (y - 0.35) clears the wall's left edge (0.6)
@@ -51,7 +56,7 @@ def test_escape_returns_the_first_free_candidate_by_distance_then_direction(smal
     objs = [Box((3.0, 0.0, 1.5), (0.3, 1.2, 0.9)), Box((3.2, -0.9, 2.4), (0.3, 0.8, 0.8)), Wall(9.0)]
     frame = make_frame(small_camera, render_depth(small_camera, np.eye(3), P0, objs))
     checker = CollisionChecker(small_camera, shield)
-    cfg = EscapeConfig(directions=directions, step_m=0.2, reach_m=1.6, plane_ahead_m=0.2)
+    cfg = _thesis(directions=directions, step_m=0.2, reach_m=1.6, plane_ahead_m=0.2)
     q = np.array([2.7, 0.0, 1.5])
     res = find_escape(checker, frame, q, cfg)
     pts, dirs, dist = escape_candidates(q, cfg)
@@ -75,3 +80,59 @@ def test_escape_rejects_a_reach_shorter_than_one_step_and_bad_points(small_camer
         find_escape(checker, frame, np.array([2.0, 0.0, 1.5]), EscapeConfig(step_m=0.5, reach_m=0.3))
     with pytest.raises(PerceptionError):
         find_escape(checker, frame, np.array([2.0, np.inf, 1.5]), EscapeConfig())
+
+
+def test_further_planes_repeat_the_layout_plane_step_apart() -> None:
+    cfg = _thesis(step_m=0.5, reach_m=1.0, plane_ahead_m=0.3, planes=3, plane_step_m=0.5)
+    pts, dirs, dist = escape_candidates(np.array([2.0, 0.0, 1.5]), cfg)
+    one, _, _ = escape_candidates(np.array([2.0, 0.0, 1.5]), cfg.model_copy(update={"planes": 1}))
+    assert len(pts) == 3 * len(one)
+    for k in range(3):
+        block = pts[k * len(one) : (k + 1) * len(one)]
+        np.testing.assert_allclose(block[:, 1:], one[:, 1:])
+        np.testing.assert_allclose(block[:, 0], 2.3 + 0.5 * k)
+    assert dirs.tolist() == [0, 1, 2, 3] * 6
+    np.testing.assert_allclose(dist, ([0.5] * 4 + [1.0] * 4) * 3)
+
+
+def test_margin_needs_the_next_ring_and_the_next_plane_free() -> None:
+    cfg = _thesis(step_m=0.5, reach_m=1.5, planes=2, margin_steps=1, margin_planes=1)
+    free, hit = CollisionState.FREE, CollisionState.COLLISION
+    states = np.full((2, 3, 4), free, dtype=np.int8)  # (plane, ring, direction)
+    states[0, 1, 0] = hit  # UP, ring 2, plane 1: blocks ring 1 of plane 1 too
+    states[1, 0, 2] = hit  # LEFT, ring 1, plane 2: blocks LEFT ring 1 of plane 1
+    ok = free_with_margin(states.reshape(-1), cfg).reshape(2, 3, 4)
+    assert not ok[0, 0, 0] and not ok[0, 1, 0] and not ok[0, 2, 0]  # outer ring: no margin checked
+    assert not ok[0, 0, 2] and ok[0, 0, 1] and ok[0, 0, 3] and ok[0, 1, 2]
+    assert not ok[1].any()  # the last plane has no plane beyond it
+    no_margin = free_with_margin(states.reshape(-1), cfg.model_copy(update={"margin_steps": 0, "margin_planes": 0}))
+    np.testing.assert_array_equal(no_margin, states.reshape(-1) == free)
+
+
+def test_ranking_prefers_the_way_back_toward_the_goal_line_and_avoids_remembered_points() -> None:
+    cfg = _thesis(step_m=0.5, reach_m=1.0, goal_line_weight=0.5)
+    q = np.array([2.0, 0.5, 1.5])  # left of the goal line y = 0
+    pts, dirs, dist = escape_candidates(q, cfg)
+    closest = rank_candidates(pts, dist, cfg)  # no goal given: the thesis's order
+    np.testing.assert_array_equal(closest, np.arange(len(pts)))
+    order = rank_candidates(pts, dist, cfg, goal_yz_m=(0.0, 1.5))
+    assert dirs[order[0]] == EscapeDirection.RIGHT and pts[order[0], 1] == pytest.approx(0.0)
+    # the same ring first, and LEFT (away from the line) last of that ring
+    assert set(order[:4].tolist()) == {0, 1, 2, 3} and order[3] == 2
+    mem = pts[order[:1]].copy()
+    order_m = rank_candidates(pts, dist, cfg, goal_yz_m=(0.0, 1.5), memory_W=mem)
+    assert order_m[0] == order[1] and order_m[-1] == order[0]
+
+
+def test_find_escape_goes_toward_the_goal_line_when_both_sides_are_free(small_camera, shield) -> None:
+    # a post straight ahead, a little left of the line: both sides are free
+    frame = make_frame(small_camera, render_depth(small_camera, np.eye(3), P0, [Box((3.1, 0.2, 3.0), (0.2, 0.6, 6.0)), Wall(11.0)]))
+    checker = CollisionChecker(small_camera, shield)
+    q = np.array([2.8, 0.0, 1.5])
+    cfg = EscapeConfig(step_m=0.25, reach_m=2.0, plane_ahead_m=0.0, planes=1, margin_planes=0)
+    closest = find_escape(checker, frame, q, cfg)
+    toward = find_escape(checker, frame, q, cfg, goal_yz_m=(-1.0, 1.5))
+    assert closest is not None and toward is not None
+    assert toward.point_W[1] < 0.0  # right, toward the goal line y = -1
+    ref = reference_check(frame, toward.point_W[None, :], shield)
+    assert ref[0] == CollisionState.FREE

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.config import CameraConfig, PlannerConfig, ShieldConfig
+from app.config import CameraConfig, EscapeConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.planning.hybrid import HybridPlanner
+from app.planning.lqr import LawMode
 from app.planning.protocol import (
     CollisionPredicted,
     DiscardReason,
@@ -25,6 +26,8 @@ from app.state import VehicleState
 
 CAMERA = CameraModel.from_config(CameraConfig(width_px=320, height_px=180))
 CFG = PlannerConfig()
+# the thesis's automaton: ESCAPE is left only at the escape point at rest
+THESIS = PlannerConfig(escape=EscapeConfig.thesis())
 GOAL = Goal(12.0, 0.0, 1.5)
 
 
@@ -121,7 +124,7 @@ def _escape_state(pl: HybridPlanner, point):
     ],
 )
 def test_escape_guard_fires_exactly_at_the_escape_point_at_rest(offset, speed: float, fires: bool) -> None:
-    pl = _planner()
+    pl = _planner(THESIS)
     point = np.array([3.0, 1.0, 1.5])
     st = _escape_state(pl, point)
     p = point + np.asarray(offset)
@@ -160,6 +163,34 @@ def test_predicted_collision_switches_to_escape_with_the_lyapunov_difference() -
     assert abs(s.reference_W[1]) > 0.5 or abs(s.reference_W[2] - 1.5) > 0.5
     assert patch is not None
     assert np.linalg.norm(patch.p_W[-1] - s.reference_W) < np.linalg.norm(p0 - s.reference_W)
+
+
+@pytest.mark.parametrize("blocked", [False, True])
+def test_escape_is_left_for_goal_when_the_goal_rollout_is_free(blocked: bool) -> None:
+    # far from its escape point and moving: only the path form of the guard can fire
+    pl = _planner()
+    point = np.array([3.0, 1.0, 1.5])
+    st = _escape_state(pl, point)
+    p, v = np.array([0.5, 0.0, 1.5]), np.array([1.0, 0.0, 0.0])
+    boxes = [((2.6, 0.0, 1.5), (0.5, 1.0, 4.0))] if blocked else []
+    st2, patch, events = pl.step(st, _vs(2.0, p), _render(p, boxes=boxes), _qe(2.0, p, v))
+    switched = [e for e in events if isinstance(e, ModeSwitch) and (e.source, e.target) == (Mode.ESCAPE, Mode.GOAL)]
+    assert bool(switched) is not blocked
+    assert patch is not None
+    if blocked:
+        assert st2.mode is Mode.ESCAPE
+    else:
+        assert st2.mode is Mode.GOAL and st2.escape is None
+        np.testing.assert_allclose(st2.reference_W, GOAL.p_W)
+        # the patch flown is the GOAL rollout that was checked, from the switching state
+        s = switched[0]
+        np.testing.assert_allclose(s.x_s, [0.5, 1.0, 0.0, 0.0, 1.5, 0.0])
+        assert s.delta_v == pytest.approx(s.v_source - s.v_target)
+        r = pl.engine.rollout(LawMode.GOAL, 2.0, p, v, GOAL.p_W)
+        np.testing.assert_allclose(patch.p_W, r.p_W[1 : len(patch) + 1])
+    # the thesis's guard never fires away from the escape point
+    st3, _, events = _planner(THESIS).step(_escape_state(_planner(THESIS), point), _vs(2.0, p), _render(p), _qe(2.0, p, v))
+    assert st3.mode is Mode.ESCAPE and not any(isinstance(e, ModeSwitch) for e in events)
 
 
 @pytest.mark.parametrize("goal_y", [-12.0, 8.0, 15.0])
