@@ -20,6 +20,7 @@ BENCHES = {
     "planner": "app.bench.planner:run",
     "sim": "app.bench.sim:run",
     "stream": "app.bench.stream:run",
+    "abort": "app.bench.abort:run",
 }
 
 
@@ -56,6 +57,37 @@ def build_parser() -> argparse.ArgumentParser:
                    help="built-in simulator: arming is rejected this long after boot (PX4-like default 4.5 s)")
     r.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="built-in simulator fault (see depthpilot sim --help); repeatable")
+    r.add_argument("--wait-arm", action=argparse.BooleanOptionalAction, default=None,
+                   help="after the preflight checks wait for `depthpilot arm` (default: on with --connect,"
+                   " off on the built-in simulator)")
+    r.add_argument("--control", metavar="URL", default=None,
+                   help="bind the operator control socket here (default: the mission's operator.control_url,"
+                   " tcp://127.0.0.1:5570); a non-loopback address needs --keys")
+    r.add_argument("--keys", metavar="DIR", default=None,
+                   help="CurveZMQ keys from `depthpilot keys DIR`: DIR/server.key_secret, DIR/authorized/")
+    r.add_argument("--curve", action="store_true", help="require CurveZMQ even on loopback (implied by --keys)")
+    r.add_argument("--abort-policy", choices=["hold", "land", "return"], default=None,
+                   help="what abort does after leaving offboard (default: the mission's operator.abort_policy, land)")
+
+    for name, text in (("status", "show the running flight's state"), ("arm", "arm a flight waiting for it"),
+                       ("abort", "abort the running flight (out of offboard, then the abort policy)"),
+                       ("land", "end the running flight: out of offboard and land")):
+        o = sub.add_parser(name, help=text)
+        o.add_argument("--control", metavar="URL", default="tcp://127.0.0.1:5570",
+                       help="the control socket of `depthpilot run` (default tcp://127.0.0.1:5570)")
+        o.add_argument("--keys", metavar="DIR", default=None,
+                       help="CurveZMQ: DIR/operators/NAME.key_secret and DIR/server.key (needed off-host)")
+        o.add_argument("--operator", metavar="NAME", default="operator", help="operator key name in --keys DIR")
+        o.add_argument("--timeout", type=float, default=3.0, metavar="S", help="seconds to wait for the answer")
+        if name == "status":
+            o.add_argument("--json", action="store_true", help="print one JSON object")
+        if name == "abort":
+            o.add_argument("--policy", choices=["hold", "land", "return"], default=None,
+                           help="override the run's abort policy")
+
+    k = sub.add_parser("keys", help="generate CurveZMQ keys for the control socket")
+    k.add_argument("dir", metavar="DIR", help="key directory (server pair, authorized/, operators/)")
+    k.add_argument("--operator", metavar="NAME", default="operator", help="name of the operator key pair to add")
 
     c = sub.add_parser("check", help="validate a mission, vehicle or world YAML file")
     c.add_argument("files", nargs="+", metavar="FILE.yaml")
@@ -91,6 +123,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--faults", metavar="FILE.yaml", help="fault file (see docs/simulator.md)")
     s.add_argument("--seed", type=int, default=0, help="camera noise seed")
 
+    w = sub.add_parser("sweep", help="fly a mission over seeded random worlds in lockstep, in parallel; aggregate")
+    w.add_argument("mission", metavar="MISSION.yaml", help="an obstacle_field mission")
+    w.add_argument("--seeds", required=True, metavar="A:B", help="run seeds A..B-1 (each varies world and noise)")
+    w.add_argument("--planner", default="hybrid,apf", metavar="NAMES",
+                   help="comma-separated: hybrid, apf, thesis (hybrid with the thesis's escape search)")
+    w.add_argument("--workers", type=int, default=None, metavar="N", help="parallel runs (default: CPU count)")
+    w.add_argument("--executor", choices=["process", "dask"], default="process",
+                   help="process: local process pool (default); dask: Dask distributed (pip install 'depthpilot[dask]')")
+    w.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a LocalCluster of --workers)")
+    w.add_argument("--camera-scale", type=float, default=0.5, metavar="F", help="render at this fraction of the resolution")
+    w.add_argument("--densities", metavar="S1,S2,...", default=None,
+                   help="scale factors of the random fields' count/density (default 1)")
+    w.add_argument("--speeds", metavar="V1,V2,...", default=None,
+                   help="cruise speeds planner.limits.v_max_m_s, m/s (a_max scaled alike)")
+    w.add_argument("--timeout", type=float, default=None, metavar="S", help="flight time limit (default: the mission's)")
+    w.add_argument("--no-noise", action="store_true", help="depth noise and holes off")
+    w.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    w.add_argument("--out", required=True, metavar="DIR", help="output directory: runs.jsonl, summary.json, table.md, *.png")
+    w.add_argument("--json", action="store_true", help="progress to stderr; the last stdout line is the JSON summary")
+
     return p
 
 
@@ -117,8 +170,23 @@ def _dispatch(args: argparse.Namespace) -> int:
                 json=args.json,
                 sim_args=sim_args,
                 boot_delay_s=args.boot_delay,
+                wait_arm=args.wait_arm,
+                control=args.control,
+                keys_dir=args.keys,
+                curve=args.curve,
+                abort_policy=args.abort_policy,
             )
         )
+    if args.command in ("status", "arm", "abort", "land"):
+        from app.runtime.operator import operator_command
+
+        return operator_command(args)
+    if args.command == "keys":
+        from app.runtime.keys import keys_command
+
+        for line in keys_command(args.dir, args.operator):
+            print(line)
+        return 0
     if args.command == "check":
         from app.config import check_file
 
@@ -144,6 +212,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         from app.sim.server import sim_command
 
         return sim_command(args)
+    if args.command == "sweep":
+        from app.eval.sweep import sweep_command
+
+        return sweep_command(args)
     raise DepthpilotError(f"unknown command {args.command!r}")
 
 

@@ -36,6 +36,8 @@ __all__ = [
     "ApfConfig",
     "PlannerConfig",
     "PlannerKind",
+    "AbortPolicy",
+    "OperatorConfig",
     "BoxSpec",
     "CylinderSpec",
     "GateSpec",
@@ -45,6 +47,7 @@ __all__ = [
     "SquareGatesMission",
     "ObstacleFieldMission",
     "MissionConfig",
+    "FailsafeConfig",
     "load_yaml",
     "load_mission",
     "load_vehicle",
@@ -357,8 +360,68 @@ class WorldConfig(_Model):
 # --------------------------------------------------------------------------- missions
 
 
+class FailsafeConfig(_Model):
+    """What the runtime does when an input goes bad (see docs/failsafes.md).
+
+    Depth ages count from the newest accepted frame's arrival; telemetry age from the
+    newest telemetry sample. The depth limits apply only to missions that plan from
+    depth (square gates, obstacle field), and only while the application streams.
+    """
+
+    # depth older than this: no new patches, the queued plan is dropped and the
+    # streamer brakes to a hold; planning resumes with the next fresh frame
+    depth_stale_s: PosFloat = 0.25
+    # depth older than this: land (outcome failsafe)
+    depth_lost_land_s: PosFloat = 3.0
+    # telemetry older than this while streaming: the link is lost; stop streaming
+    # (and MAVSDK's re-sends), land if the link returns with the vehicle still ours
+    telemetry_timeout_s: PosFloat = 1.5
+    # how long to wait for a lost link to come back before giving up on the landing
+    link_recover_s: NonNegFloat = 10.0
+    # remaining battery below this fraction (0-1) in flight: land
+    battery_land_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.2
+    # the event loop silent this long while armed: a watchdog thread stops offboard
+    # (ending MAVSDK's re-sends of the last setpoint) and commands hold
+    loop_stall_s: Annotated[float, Field(ge=0.05, le=5)] = 0.5
+
+    @model_validator(mode="after")
+    def _order(self) -> "FailsafeConfig":
+        if self.depth_lost_land_s <= self.depth_stale_s:
+            raise ValueError("depth_lost_land_s: must be > depth_stale_s")
+        return self
+
+
+class AbortPolicy(str, Enum):
+    """What an operator's abort does once offboard is stopped."""
+
+    HOLD = "hold"  # stay where it is in the autopilot's hold mode (a pilot takes over)
+    LAND = "land"  # land where it is
+    RETURN = "return"  # the autopilot's return to launch
+
+
+class OperatorConfig(_Model):
+    """The operator's control socket (``docs/operator.md``).
+
+    ``control_url`` is a ZMQ bind address ``tcp://HOST:PORT``; anything but a
+    loopback host requires CurveZMQ (``curve`` forces it on loopback too) with the
+    server's secret key file and a directory of authorised operator public keys, as
+    ``depthpilot keys DIR`` writes them (``DIR/server.key_secret``, ``DIR/authorized``).
+    Relative paths are taken from the working directory of ``depthpilot run``.
+    """
+
+    control_url: Annotated[str, Field(pattern=r"^tcp://([^\s:/\[\]]+|\[[0-9a-fA-F:.]+\]):\d{1,5}$")] = (
+        "tcp://127.0.0.1:5570"
+    )
+    abort_policy: AbortPolicy = AbortPolicy.LAND
+    curve: bool = False
+    server_secret_key_file: str | None = None
+    authorized_keys_dir: str | None = None
+
+
 class _MissionBase(_Model):
     name: str | None = None
+    failsafe: FailsafeConfig = FailsafeConfig()
+    operator: OperatorConfig = OperatorConfig()
     vehicle: VehicleConfig = VehicleConfig()
     planner: PlannerConfig = PlannerConfig()
     world: WorldConfig = WorldConfig()
@@ -506,13 +569,21 @@ def load_yaml(path: str | Path) -> tuple[Any, _LineMap]:
         line = mark.line + 1 if mark is not None else None
         problem = err.problem or err.context or "malformed YAML"
         raise ConfigError(f"invalid YAML: {problem}", str(path), line) from None
+    except yaml.reader.ReaderError as err:
+        # a control character: name it and its line, in one line
+        line = text.count("\n", 0, max(0, err.position)) + 1
+        raise ConfigError(f"invalid YAML: unacceptable character #x{err.character:04x}", str(path), line) from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"invalid YAML: {err}", str(path)) from None
+        first = (str(err).splitlines() or ["malformed YAML"])[0]
+        raise ConfigError(f"invalid YAML: {first}", str(path)) from None
     except RecursionError:
         raise ConfigError("invalid YAML: nested too deeply", str(path)) from None
     if node is None or data is None:
         raise ConfigError("file is empty", str(path), 1)
-    lines.walk(node)
+    try:
+        lines.walk(node)
+    except RecursionError:
+        raise ConfigError("invalid YAML: nested too deeply", str(path)) from None
     return data, lines
 
 
@@ -587,6 +658,11 @@ def _validate(model: Any, data: Any, lines: _LineMap) -> Any:
         if named and first.get("type") == "value_error":
             loc = loc + (named.group(1),)
             message = named.group(2)
+        if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
+            # name the discriminating key (`mission`, `kind`), not just its parent
+            disc = str(first.get("ctx", {}).get("discriminator", "")).strip("'\"")
+            if disc.isidentifier():
+                loc = loc + (disc,)
         path, line = lines.locate(loc)
         field = _format_loc(loc) or None
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
@@ -602,9 +678,10 @@ def _resolve_includes(data: Any, lines: _LineMap, base: Path) -> Any:
         value = out.get(key)
         if isinstance(value, str):
             sub_path = (base / value).resolve() if not Path(value).is_absolute() else Path(value)
-            if not sub_path.exists():
+            if not sub_path.is_file():
+                what = "not found" if not sub_path.exists() else "is not a file"
                 raise ConfigError(
-                    f"included file {value!r} not found", lines.path, lines.lines.get((key,)), key
+                    f"included file {value!r} {what}", lines.path, lines.lines.get((key,)), key
                 )
             sub_data, sub_lines = load_yaml(sub_path)
             if key == "vehicle" and isinstance(sub_data, dict) and "vehicle" in sub_data:

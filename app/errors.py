@@ -85,3 +85,7 @@ class MissionAborted(DepthpilotError):
 
 class SimulationError(DepthpilotError):
     """A simulator query is malformed (e.g. a point that is not a 3-vector)."""
+
+
+class OperatorError(DepthpilotError):
+    """The operator's control socket: no server, no answer, a refused request or key."""

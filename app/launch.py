@@ -43,6 +43,33 @@ class RunArgs:
     json: bool = False
     sim_args: tuple[str, ...] = ()
     boot_delay_s: float | None = None
+    # operator control (docs/operator.md); None: from the mission's operator section
+    wait_arm: bool | None = None  # None: on with --connect, off on the built-in simulator
+    control: str | None = None
+    keys_dir: str | None = None
+    curve: bool = False
+    abort_policy: str | None = None
+
+
+def _operator_config(base: Any, args: RunArgs) -> Any:
+    """The mission's ``operator:`` section with the command line's overrides."""
+    from app.config import AbortPolicy
+    from app.runtime.keys import AUTHORIZED_DIR, SERVER_NAME
+    from app.runtime.operator import parse_control_url
+
+    update: dict[str, Any] = {}
+    if args.control is not None:
+        parse_control_url(args.control)
+        update["control_url"] = args.control
+    if args.curve:
+        update["curve"] = True
+    if args.keys_dir is not None:  # keys given: CURVE on, loopback or not
+        update["curve"] = True
+        update["server_secret_key_file"] = str(Path(args.keys_dir) / f"{SERVER_NAME}.key_secret")
+        update["authorized_keys_dir"] = str(Path(args.keys_dir) / AUTHORIZED_DIR)
+    if args.abort_policy is not None:
+        update["abort_policy"] = AbortPolicy(args.abort_policy)
+    return base.model_copy(update=update)
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -190,9 +217,13 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     from app.runtime.supervisor import Supervisor
     from app.runtime.vehicle import MavsdkVehicle
 
+    from app.runtime.operator import ControlServer, serve_during, server_keys_for
+
     cfg = load_mission(args.mission)
     if args.world is not None:
         cfg = cfg.model_copy(update={"world": load_world(args.world)})
+    operator_cfg = _operator_config(cfg.operator, args)
+    control_keys = server_keys_for(operator_cfg)  # before anything starts: bad keys fly nothing
     if args.connect is not None and args.sim_args:
         raise UsageError("simulator options only apply without --connect")
 
@@ -227,11 +258,22 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         recorder = DepthRecorder(run_dir / "depth.rec", source=depth_spec or "") if args.record and depth_spec else None
         depth = open_depth_source(depth_spec, recorder=recorder) if depth_spec else None
         vehicle = MavsdkVehicle(connect)
-        supervisor = Supervisor(cfg, vehicle, depth, flight_log, progress)
+        wait_arm = args.wait_arm if args.wait_arm is not None else args.connect is not None
+        supervisor = Supervisor(
+            cfg, vehicle, depth, flight_log, progress, wait_arm=wait_arm, abort_policy=operator_cfg.abort_policy
+        )
+        # a run of the built-in simulator moves to a free port when the default is taken
+        fallback = "tcp://127.0.0.1:*" if sim is not None and args.control is None and control_keys is None else None
+        control = ControlServer(operator_cfg.control_url, supervisor, control_keys, fallback_url=fallback)
 
         async def fly() -> Any:
             try:
-                return await supervisor.run()
+                async with control:
+                    progress(
+                        f"operator control on {control.endpoint}"
+                        f" ({'CURVE' if control.curve else 'loopback'}; abort policy {operator_cfg.abort_policy.value})"
+                    )
+                    return await serve_during(control, supervisor.run())
             finally:
                 await vehicle.close()
 
@@ -250,6 +292,8 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         result["setpoint_jitter_p99_ms"] = round(supervisor.streamer.jitter()["period_jitter_p99_ms"], 3)
     except DepthpilotError:
         pass
+    # failsafe and bad-input counters (depth received/accepted/stale/malformed, fence clips)
+    result["health"] = supervisor.health()
     (run_dir / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     if not args.json:
         progress(f"outcome: {result['outcome']}  ({run_dir})")

@@ -95,6 +95,7 @@ class DepthSourceStats:
     malformed: int = 0  # rejected by the decoder
     superseded: int = 0  # never decoded: a newer message was already waiting
     last_delay_s: float = 0.0  # excess delay of the last accepted frame, seconds
+    last_arrival_s: float | None = None  # when the last accepted frame arrived, seconds (monotonic)
 
 
 class _Latest:
@@ -138,6 +139,7 @@ class _Latest:
         self.stats.last_delay_s = delay
         self._frame = frame
         self._arrival_s = arrival_s
+        self.stats.last_arrival_s = arrival_s
         self._version += 1
         self._event.set()
         return True

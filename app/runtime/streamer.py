@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from app.errors import SetpointError, VehicleError
 from app.planning.trajectory import Trajectory, TrajectorySample
+from app.runtime.geofence import Geofence
 from app.runtime.protocols import SetpointSink
 
 __all__ = [
@@ -208,6 +209,7 @@ class StreamStats:
     missed_ticks: int = 0  # deadlines skipped because the loop was blocked longer than T_s
     send_errors: int = 0
     brakes: int = 0  # times the queue ran dry while a plan was streaming
+    fence_clips: int = 0  # setpoints the geofence had to move or stop at a face
     sent_s: list[float] = field(default_factory=list)  # send times, seconds (bounded)
 
 
@@ -269,6 +271,9 @@ class SetpointStreamer:
         Number of send times kept in ``stats.sent_s``; ``records`` keeps as many.
     keep_records : bool, optional
         Keep a :class:`TickRecord` per tick (tests, flight log).
+    fence : Geofence, optional
+        Every setpoint is clipped into it just before it is sent
+        (:mod:`app.runtime.geofence`): no setpoint outside it is ever sent.
     """
 
     def __init__(
@@ -283,6 +288,7 @@ class SetpointStreamer:
         max_send_failures: int = 25,
         history: int = 200_000,
         keep_records: bool = False,
+        fence: Geofence | None = None,
     ) -> None:
         if not (np.isfinite(t_s_s) and t_s_s > 0):
             raise SetpointError(f"T_s must be > 0 s, got {t_s_s}")
@@ -302,6 +308,7 @@ class SetpointStreamer:
         self._max_failures = int(max_send_failures)
         self._history = int(history)
         self._keep_records = keep_records
+        self.fence = fence
         self.stats = StreamStats()
         self.records: list[TickRecord] = []
         self.mode = StreamMode.HOLD
@@ -327,6 +334,9 @@ class SetpointStreamer:
             await self._sleep_until(loop, deadline)
             now = self._clock()
             sample, mode = self._choose(deadline)
+            if self.fence is not None:
+                sample, clipped = self.fence.clip(sample)
+                self.stats.fence_clips += clipped
             try:
                 res = self._send(sample.p_W, sample.v_W, sample.a_W, sample.yaw_rad)
                 if inspect.isawaitable(res):

@@ -504,6 +504,46 @@ class MavsdkVehicle:
             "leaving offboard", lambda: self._mode != FlightMode.OFFBOARD, self.mode_confirm_timeout_s
         )
 
+    def emergency_hold(self) -> None:
+        """Blocking and thread-safe: stop offboard (MAVSDK's re-sends too), then hold.
+
+        For the loop watchdog (:class:`app.runtime.failsafe.LoopWatchdog`), which
+        calls it from its own thread while the event loop is stuck. MAVSDK 4's
+        plugin calls are ctypes calls into the thread-safe C++ library (its asyncio
+        wrappers run the same calls in a thread pool); neither waits on the event
+        loop. The mode is not confirmed here: telemetry reaches :attr:`state` only
+        through the (stuck) loop.
+
+        Raises
+        ------
+        VehicleError
+            Not connected, or both requests failed.
+        """
+        action, offboard, _ = self._require()
+        errors: list[str] = []
+        try:
+            offboard._plugin.stop()  # ends the 20 Hz re-sends first, then asks for hold
+        except MavsdkError as err:
+            errors.append(f"offboard stop: {_result_name(err)}")
+        try:
+            action._plugin.hold()
+        except MavsdkError as err:
+            errors.append(f"hold: {_result_name(err)}")
+        if len(errors) == 2:
+            raise VehicleError("emergency hold failed: " + "; ".join(errors))
+
+    async def release_offboard(self) -> None:
+        """End MAVSDK's re-sends of the last setpoint without sending any mode command.
+
+        For when someone else (a pilot, PX4's failsafe) took the vehicle out of
+        offboard: :meth:`stop_offboard` would ask for hold and fight them. Destroying
+        the offboard plugin ends its re-send timer; a fresh one is made for later use.
+        """
+        if self._offboard is None or self._system is None:
+            return
+        self._offboard.destroy()
+        self._offboard = OffboardAsync(self._system)
+
     async def hold(self) -> None:
         """Switch to hold; confirmed from the heartbeat."""
         action, _, _ = self._require()
@@ -520,6 +560,16 @@ class MavsdkVehicle:
                 self._mode == FlightMode.LAND
                 or self._landed in (LandedState.LANDING, LandedState.ON_GROUND)
             ),
+            self.mode_confirm_timeout_s,
+        )
+
+    async def return_to_launch(self) -> None:
+        """Switch to PX4's return mode (climb, fly home, land); confirmed from the heartbeat."""
+        action, _, _ = self._require()
+        await self._command("return to launch", action.return_to_launch)
+        await self._wait_for(
+            "return mode",
+            lambda: self._mode in (FlightMode.RETURN, FlightMode.LAND) or self._landed is LandedState.ON_GROUND,
             self.mode_confirm_timeout_s,
         )
 

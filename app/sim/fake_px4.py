@@ -464,6 +464,7 @@ class FakePx4:
         self.setpoint_log: list[tuple[float, Setpoint]] = []
         self.record = False
         self._gps_was_lost = False
+        self._takeovers_done: set[int] = set()
         self._statustext_queue: list[tuple[int, str]] = []
 
     # ------------------------------------------------------------------ time
@@ -544,6 +545,10 @@ class FakePx4:
                       mavlink.MAV_SEVERITY_CRITICAL if not gps_ok else mavlink.MAV_SEVERITY_INFO)
         if not self.armed:
             return
+        for i, tk in enumerate(self.faults.takeovers):
+            if t >= tk.at_s and i not in self._takeovers_done:
+                self._takeovers_done.add(i)
+                self._pilot_takeover(tk.mode, t)
         # take-off and landing detection (the vehicle's land detector, like PX4's)
         if not self.taken_off and not on_ground and float(st.p_W[2]) - self.p_home_W[2] > 0.3:
             self.taken_off = True
@@ -583,6 +588,20 @@ class FakePx4:
             self.failsafe = "position loss"
             self._log(t, "Failsafe: no position estimate, descending", mavlink.MAV_SEVERITY_CRITICAL)
             self._set_mode(Px4Mode.LAND, t)
+
+    def _pilot_takeover(self, mode_name: str, t: float) -> None:
+        """Injected fault: a pilot selects a mode (RC switch or ground station).
+
+        The manual modes are flown as a position hold where the pilot took over (a
+        pilot with centred sticks); this fake has no RC input to fly them otherwise.
+        """
+        mode = {"hold": Px4Mode.HOLD, "posctl": Px4Mode.POSCTL, "altctl": Px4Mode.ALTCTL,
+                "land": Px4Mode.LAND, "return": Px4Mode.RETURN}[mode_name]
+        st = self.sim.state
+        self.flight.hold_p_W = np.array(st.p_W, dtype=float)
+        self.flight.hold_yaw_rad = _yaw_of(st.R_WB)
+        self._log(t, f"Pilot took over: {mode.flight_mode.value}", mavlink.MAV_SEVERITY_WARNING)
+        self._set_mode(mode, t)
 
     def _offboard_loss(self, t: float) -> None:
         act = int(self.params["COM_OBL_RC_ACT"])
@@ -1048,6 +1067,7 @@ class FakePx4:
         """(voltage_v, remaining_percent): a 4S pack draining linearly over 20 min armed."""
         armed_s = (self.t_phys_s - self.armed_at_s) if self.armed else 0.0
         frac = max(0.0, 1.0 - armed_s / 1200.0) if self.armed else 1.0
+        frac = min(frac, self.faults.battery_cap(self.t_phys_s))  # injected battery drop
         return 4 * (3.5 + 0.7 * frac), int(round(100 * frac))
 
     def _battery(self, t: float) -> Any:

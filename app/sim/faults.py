@@ -17,10 +17,17 @@ YAML form (every key optional)::
     arming_denied: true         # every arm request is TEMPORARILY_REJECTED
     gps_losses:                 # no fix, GPS unhealthy, no global position
       - {at_s: 20.0, duration_s: 5.0}
+    battery_drops:              # from at_s on the battery reports at most this fraction
+      - {at_s: 30.0, fraction: 0.15}
+    takeovers:                  # a pilot (RC switch, ground station) selects a mode
+      - {at_s: 25.0, mode: posctl}
+    depth_losses:               # the camera publishes nothing during each window
+      - {at_s: 15.0, duration_s: 1.0}
     seed: 0                     # seed of the loss draws
 
 Command-line form (repeatable ``--fault``): ``loss=F``, ``latency=S``,
-``cut=AT:DURATION``, ``arming-denied``, ``gps-loss=AT:DURATION``, ``seed=N``.
+``cut=AT:DURATION``, ``arming-denied``, ``gps-loss=AT:DURATION``,
+``battery=FRACTION@AT``, ``takeover=MODE@AT``, ``depth-loss=AT:DURATION``, ``seed=N``.
 """
 
 from __future__ import annotations
@@ -29,14 +36,18 @@ import heapq
 import itertools
 import random
 from pathlib import Path
-from typing import Annotated, Iterable
+from typing import Annotated, Iterable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.config import _validate, load_yaml  # one YAML loader, with file:line errors
 from app.errors import ConfigError, UsageError
 
-__all__ = ["TimeWindow", "FaultConfig", "LinkFaults", "load_faults", "parse_fault_args"]
+__all__ = ["TimeWindow", "BatteryDrop", "Takeover", "FaultConfig", "LinkFaults", "load_faults", "parse_fault_args"]
+
+#: modes a pilot may select in a takeover (the fake flies the manual ones as a
+#: position hold: a pilot with centred sticks)
+TAKEOVER_MODES = ("hold", "posctl", "altctl", "land", "return")
 
 
 class TimeWindow(BaseModel):
@@ -51,6 +62,24 @@ class TimeWindow(BaseModel):
         return self.at_s <= t_s < self.at_s + self.duration_s
 
 
+class BatteryDrop(BaseModel):
+    """From ``at_s`` on, the battery reports at most ``fraction`` remaining (0-1)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    at_s: Annotated[float, Field(ge=0)]
+    fraction: Annotated[float, Field(ge=0, le=1)]
+
+
+class Takeover(BaseModel):
+    """At ``at_s`` a pilot selects ``mode`` (one of TAKEOVER_MODES)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    at_s: Annotated[float, Field(ge=0)]
+    mode: Literal["hold", "posctl", "altctl", "land", "return"]
+
+
 class FaultConfig(BaseModel):
     """The faults the simulator injects; the default injects none."""
 
@@ -61,7 +90,19 @@ class FaultConfig(BaseModel):
     link_cuts: tuple[TimeWindow, ...] = ()
     arming_denied: bool = False
     gps_losses: tuple[TimeWindow, ...] = ()
+    battery_drops: tuple[BatteryDrop, ...] = ()
+    takeovers: tuple[Takeover, ...] = ()
+    depth_losses: tuple[TimeWindow, ...] = ()
     seed: int = 0
+
+    def battery_cap(self, t_s: float) -> float:
+        """The most the battery may report at ``t_s``, fraction 0-1 (1: no drop)."""
+        caps = [d.fraction for d in self.battery_drops if t_s >= d.at_s]
+        return min(caps) if caps else 1.0
+
+    def depth_lost(self, t_s: float) -> bool:
+        """True while the camera is silenced at simulator time ``t_s``."""
+        return any(w.contains(t_s) for w in self.depth_losses)
 
     def link_cut(self, t_s: float) -> bool:
         """True while a link cut is active at simulator time ``t_s``."""
@@ -108,6 +149,9 @@ def parse_fault_args(items: Iterable[str], base: FaultConfig | None = None) -> F
     data = (base or FaultConfig()).model_dump()
     cuts = list(data["link_cuts"])
     gps = list(data["gps_losses"])
+    drops = list(data["battery_drops"])
+    takeovers = list(data["takeovers"])
+    depth = list(data["depth_losses"])
     for item in items:
         name, _, value = item.partition("=")
         name = name.strip().replace("_", "-")
@@ -120,6 +164,20 @@ def parse_fault_args(items: Iterable[str], base: FaultConfig | None = None) -> F
                 cuts.append(_window(value, name))
             elif name == "gps-loss":
                 gps.append(_window(value, name))
+            elif name == "depth-loss":
+                depth.append(_window(value, name))
+            elif name == "battery":
+                frac, sep, at = value.partition("@")
+                if not sep:
+                    raise UsageError(f"--fault {item!r}: battery=FRACTION@AT, e.g. battery=0.15@20")
+                drops.append({"at_s": float(at), "fraction": float(frac)})
+            elif name == "takeover":
+                mode, sep, at = value.partition("@")
+                if not sep or mode not in TAKEOVER_MODES:
+                    raise UsageError(
+                        f"--fault {item!r}: takeover=MODE@AT with MODE one of {', '.join(TAKEOVER_MODES)}"
+                    )
+                takeovers.append({"at_s": float(at), "mode": mode})
             elif name == "arming-denied":
                 data["arming_denied"] = value.strip().lower() not in ("0", "false", "no", "off")
             elif name == "seed":
@@ -127,12 +185,16 @@ def parse_fault_args(items: Iterable[str], base: FaultConfig | None = None) -> F
             else:
                 raise UsageError(
                     f"--fault {item!r}: unknown fault (loss=F, latency=S, cut=AT:DUR,"
-                    " arming-denied, gps-loss=AT:DUR, seed=N)"
+                    " arming-denied, gps-loss=AT:DUR, battery=F@AT, takeover=MODE@AT,"
+                    " depth-loss=AT:DUR, seed=N)"
                 )
         except ValueError:
             raise UsageError(f"--fault {item!r}: not a number") from None
     data["link_cuts"] = cuts
     data["gps_losses"] = gps
+    data["battery_drops"] = drops
+    data["takeovers"] = takeovers
+    data["depth_losses"] = depth
     try:
         return FaultConfig.model_validate(data)
     except ValidationError as err:

@@ -253,8 +253,8 @@ class SimServer:
             if next_t < now:  # rendering fell behind: skip, do not burst
                 next_t = now + period
             pose = self._pose
-            if pose is None:
-                continue
+            if pose is None or self.px4.faults.depth_lost(self.px4.now_s()):
+                continue  # no pose yet, or an injected depth loss: nothing published
             stamp, R_WB, p_W = pose
             frame = self.renderer.frame(R_WB, p_W, stamp_s=stamp, seq=seq)
             seq += 1
