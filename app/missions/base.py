@@ -393,6 +393,16 @@ class PhasedMission(Generic[I]):
         """Mission-specific report fields (gates passed, tracking RMSE, ...)."""
         return {}
 
+    def progress(self, inner: I, obs: Observation) -> str:
+        """A few words on where the mission is, for the progress lines (e.g. the distance to go)."""
+        return ""
+
+    def describe(self, state: FlightState[I], obs: Observation) -> str:
+        """The progress-line text for ``state`` (empty before the mission proper begins)."""
+        if state.inner is None or state.phase not in (Phase.TO_START, Phase.RUNNING):
+            return ""
+        return self.progress(state.inner, obs)
+
     # ------------------------------------------------------------- the machine
 
     def initial_state(self) -> FlightState[I]:

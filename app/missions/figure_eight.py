@@ -613,6 +613,10 @@ class FigureEight(PhasedMission[FigureEightState]):
             ev = (Event("lap_learning", {"lap": len(st.sets), "coeffs": _coeff_record(new), "flown": _coeff_record(y)}),)
         return replace(st, sets=st.sets + (new,), rec_t_s=(), rec_p_W=()), ev
 
+    def progress(self, inner: FigureEightState, obs: Observation) -> str:
+        rmse = math.sqrt(inner.sq_err_sum_m2 / inner.n_err) if inner.n_err else float("nan")
+        return f"step={inner.step.value} lap={min(inner.lap_index + 1, self.cfg.laps)}/{self.cfg.laps} rmse={rmse:.3f} m"
+
     def extra_report(self, inner: FigureEightState | None) -> dict[str, Any]:
         out: dict[str, Any] = {
             "mode_switches": 0,

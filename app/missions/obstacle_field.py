@@ -132,6 +132,11 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
             return st, tuple(cmds), Phase.RUNNING, RunResult(Outcome.STUCK, {"reason": f"planner stuck: {st.stuck_reason}"})
         return st, tuple(cmds), Phase.RUNNING, None
 
+    def progress(self, inner: ObstacleFieldState, obs: Observation) -> str:
+        mode = getattr(getattr(inner.planner_state, "mode", None), "value", "-")
+        to_go_m = self.cfg.goal_x_m - float(obs.vehicle.p_W[0])
+        return f"planner={mode} to_goal={to_go_m:5.1f} m switches={inner.mode_switches}"
+
     def extra_report(self, inner: ObstacleFieldState | None) -> dict[str, Any]:
         out: dict[str, Any] = {"planner": self.cfg.planner.kind.value, "goal_x_m": self.cfg.goal_x_m}
         if inner is None:

@@ -265,6 +265,14 @@ class SquareGates(PhasedMission[SquareGatesState]):
             report["reason"] = reason
         return RunResult(outcome, report)
 
+    def progress(self, inner: SquareGatesState, obs: Observation) -> str:
+        n = len(self.cfg.gates)
+        if inner.gate >= n:
+            return f"gates {n}/{n} passed"
+        g = np.asarray(self.cfg.gates[inner.gate].center_W_m, dtype=float)
+        to_gate_m = float(np.linalg.norm(g - np.asarray(obs.vehicle.p_W, dtype=float)))
+        return f"gate {inner.gate + 1}/{n} step={inner.step.value} to_gate={to_gate_m:4.1f} m"
+
     def extra_report(self, inner: SquareGatesState | None) -> dict[str, Any]:
         passed = inner.passed if inner is not None else ()
         return {

@@ -106,3 +106,16 @@ def test_obstacle_field_yaml_straight_line_to_the_goal_collides():
     start = np.array([cfg.start_W_m[0], cfg.start_W_m[1], cfg.cruise_altitude_m])
     goal = np.array([cfg.goal_x_m, cfg.goal_y_m, cfg.cruise_altitude_m])
     assert not world.segment_clear(start, goal, cfg.vehicle.body_radius_m)
+
+
+def test_progress_line_names_the_planner_mode_and_the_distance_to_go() -> None:
+    from app.missions.base import FlightState, Observation, Phase
+    from app.missions.obstacle_field import ObstacleField, ObstacleFieldState
+    from app.state import VehicleState
+
+    cfg = ObstacleFieldMission(mission="obstacle_field", goal_x_m=20.0)
+    mission = ObstacleField(cfg)
+    obs = Observation(t_s=1.0, vehicle=VehicleState(stamp_s=1.0, p_W=np.array([4.5, 0.0, 1.5])))
+    assert mission.describe(FlightState(phase=Phase.TAKEOFF), obs) == ""
+    line = mission.describe(FlightState(phase=Phase.RUNNING, inner=ObstacleFieldState()), obs)
+    assert "to_goal= 15.5 m" in line
