@@ -9,7 +9,7 @@
 # the goal line, with margins and a memory of dead ends) crosses this field; the
 # thesis's 4-direction search gets stuck in it (Fig. 5.13). To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
-#                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false}}
+#                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0}}
 #
 #   depthpilot check missions/obstacle_field.yaml
 #   depthpilot run missions/obstacle_field.yaml

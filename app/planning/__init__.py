@@ -11,6 +11,7 @@ implement :class:`app.planning.protocol.Planner`::
 
 from __future__ import annotations
 
+from app.errors import PlanningError
 from app.config import PlannerConfig, PlannerKind, ShieldConfig
 from app.perception.camera import CameraModel
 from app.planning.apf import ApfPlanner
@@ -34,7 +35,17 @@ __all__ = [
 def make_planner(
     cfg: PlannerConfig, camera: CameraModel, shield: ShieldConfig, yaw_rad: float = 0.0
 ) -> HybridPlanner | ApfPlanner:
-    """The planner of ``cfg.kind`` (``hybrid`` or ``apf``)."""
-    if cfg.kind is PlannerKind.APF:
+    """The planner of ``cfg.kind`` (``hybrid`` or ``apf``).
+
+    Raises
+    ------
+    PlanningError
+        An unknown kind (e.g. from a config built without validation).
+    """
+    try:
+        kind = PlannerKind(cfg.kind)
+    except ValueError:
+        raise PlanningError(f"unknown planner kind {cfg.kind!r} (hybrid or apf)") from None
+    if kind is PlannerKind.APF:
         return ApfPlanner(cfg, camera, shield, yaw_rad)
     return HybridPlanner(cfg, camera, shield, yaw_rad)

@@ -413,12 +413,9 @@ class LockstepResult:
 
 def make_planner(mission: ObstacleFieldMission, camera: CameraModel) -> Any:
     """The mission's planner (hybrid or APF) for frames of ``camera``."""
-    from app.config import PlannerKind
+    from app.planning import make_planner as _make
 
-    if mission.planner.kind is PlannerKind.APF:
-        from app.planning.apf import ApfPlanner
-
-        return ApfPlanner(mission.planner, camera, mission.vehicle.shield)
+    return _make(mission.planner, camera, mission.vehicle.shield)
     from app.planning.hybrid import HybridPlanner
 
     return HybridPlanner(mission.planner, camera, mission.vehicle.shield)

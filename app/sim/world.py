@@ -508,7 +508,8 @@ class ClearanceTracker:
     Feed it every simulated pose with :meth:`update`; it checks the straight segment
     from the previous position (so a fast step cannot tunnel through a thin gate
     bar), records the first :class:`CollisionEvent` and the minimum clearance
-    ``distance - body_radius_m`` seen.
+    ``distance - body_radius_m`` seen (exact along a step that comes within a step's
+    length of contact, else at the poses).
 
     Parameters
     ----------
@@ -533,10 +534,15 @@ class ClearanceTracker:
     def update(self, t_s: float, p_W: ArrayLike) -> CollisionEvent | None:
         """Check the step to ``p_W`` (3,) at time ``t_s``; return the event if this step collides."""
         p = np.asarray(p_W, dtype=float)
-        if self._prev_W is None:
-            d = self.world.distance(p, self.include_ground)
-        else:
-            d = self.world.segment_distance(self._prev_W, p, self.include_ground)
+        d = self.world.distance(p, self.include_ground)
+        if self._prev_W is not None:
+            # the distance field is 1-Lipschitz: along the step it is at least
+            # d - step_m, so the exact (costly, ~4 ms) segment query is needed only when
+            # the step could touch an obstacle; otherwise the clearance is taken at the
+            # poses, within half a step (6 mm at 1.5 m/s and 4 ms) of the true minimum
+            step_m = float(np.linalg.norm(p - self._prev_W))
+            if step_m > 0.0 and d - step_m - self.body_radius_m < 0.0:
+                d = min(d, self.world.segment_distance(self._prev_W, p, self.include_ground))
         self._prev_W = p
         clearance = d - self.body_radius_m
         if clearance < self.min_clearance_m:

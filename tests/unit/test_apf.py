@@ -95,3 +95,17 @@ def test_apf_planner_flies_to_the_goal_plane_in_free_space() -> None:
 @pytest.mark.parametrize("kind, cls", [(PlannerKind.APF, ApfPlanner), (PlannerKind.HYBRID, HybridPlanner)])
 def test_make_planner_follows_the_mission_planner_kind(kind, cls) -> None:
     assert isinstance(make_planner(PlannerConfig(kind=kind), CAMERA, ShieldConfig()), cls)
+
+
+def test_make_planner_builds_apf_even_from_an_unvalidated_kind_string() -> None:
+    # model_copy(update=...) skips validation: the kind arrives as a plain string
+    from app.config import CameraConfig, PlannerConfig, ShieldConfig
+    from app.errors import PlanningError
+    from app.perception.camera import CameraModel
+    from app.planning import ApfPlanner, make_planner
+
+    camera = CameraModel.from_config(CameraConfig())
+    cfg = PlannerConfig().model_copy(update={"kind": "apf"})
+    assert isinstance(make_planner(cfg, camera, ShieldConfig()), ApfPlanner)
+    with pytest.raises(PlanningError, match="unknown planner kind"):
+        make_planner(PlannerConfig().model_copy(update={"kind": "rrt"}), camera, ShieldConfig())
