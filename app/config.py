@@ -187,7 +187,8 @@ class EscapeConfig(_Model):
     own search is the preset :meth:`thesis`; in a mission YAML::
 
         planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
-                           margin_steps: 0, margin_planes: 0, exit_when_goal_free: false}}
+                           margin_steps: 0, margin_planes: 0, exit_when_goal_free: false,
+                           backout_m: 0.0}}
     """
 
     directions: Literal[4, 8] = 8
@@ -219,6 +220,14 @@ class EscapeConfig(_Model):
     # ESCAPE -> GOAL also when the GOAL rollout from the planned state is FREE, not only
     # at the escape point at about zero velocity (the thesis's guard)
     exit_when_goal_free: bool = True
+    # no admissible patch for backout_after_s with the vehicle at rest (a pocket the
+    # forward camera cannot see out of): retrace up to backout_m of the path already
+    # flown (every point of it was checked when planned) at backout_speed_m_s, then
+    # search again with the wider view from there; 0 m: never (the thesis)
+    backout_m: NonNegFloat = 1.5
+    backout_after_s: PosFloat = 1.0
+    backout_speed_m_s: PosFloat = 0.6
+    backout_max: Annotated[int, Field(ge=0, le=50)] = 6
 
     @classmethod
     def thesis(cls) -> "EscapeConfig":
@@ -231,6 +240,7 @@ class EscapeConfig(_Model):
             margin_steps=0,
             margin_planes=0,
             exit_when_goal_free=False,
+            backout_m=0.0,
         )
 
 

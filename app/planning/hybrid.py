@@ -48,7 +48,7 @@ the planner stops producing patches (the streamer brakes and holds).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,7 +59,7 @@ from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
 from app.planning.lqr import LawMode, design
-from app.planning.patches import Rollout, RolloutEngine, check_rollout, check_rollouts
+from app.planning.patches import Rollout, RolloutEngine, check_rollout, check_rollouts, retrace
 from app.planning.protocol import (
     CollisionPredicted,
     DiscardReason,
@@ -78,9 +78,32 @@ from app.planning.stability import lyapunov_matrix, lyapunov_value
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
 
-__all__ = ["HybridState", "HybridPlanner", "Mode", "Outcome"]
+__all__ = ["BackedOut", "HybridState", "HybridPlanner", "Mode", "Outcome"]
 
 _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
+# spacing of the remembered flown path (the trail a back-out retraces), metres, and
+# how many of its points are kept (20 m of path)
+_TRAIL_STEP_M = 0.1
+_TRAIL_POINTS = 200
+
+
+@dataclass(frozen=True, eq=False)
+class BackedOut(Event):
+    """No admissible patch at rest: the planner retraces the path it came along.
+
+    Attributes
+    ----------
+    mode : Mode
+        The mode kept through the back-out.
+    p_to_W : (3,) ndarray
+        Where the retrace ends, metres in F_W.
+    length_m : float
+        Length retraced, metres.
+    """
+
+    mode: Mode
+    p_to_W: NDArray[np.float64]
+    length_m: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,6 +135,11 @@ class HybridState:
         Escape points abandoned because the way to them collided, with the time
         they were abandoned (seconds): the search ranks candidates near them last
         for ``escape.memory_s``.
+    trail_W : (M, 3) ndarray
+        The planned path of the kept patches, a point every ``_TRAIL_STEP_M``,
+        oldest first, metres in F_W: what a back-out retraces (and consumes).
+    backouts : int
+        Back-outs so far (at most ``escape.backout_max``).
     """
 
     mode: Mode
@@ -125,6 +153,8 @@ class HybridState:
     switches: int = 0
     tail: Trajectory | None = None
     memory: tuple[tuple[float, NDArray[np.float64]], ...] = ()
+    trail_W: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
+    backouts: int = 0
 
 
 def _finite3(name: str, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -245,6 +275,7 @@ class HybridPlanner:
         if not math.isfinite(now):
             raise PlanningError(f"vehicle_state.stamp_s must be finite, got {now!r}")
         p_veh = _finite3("vehicle_state.p_W", vehicle_state.p_W)
+        v_veh = _finite3("vehicle_state.v_W", vehicle_state.v_W)
         events: list[Event] = []
 
         # progress toward the goal, measured on the vehicle (not the plan)
@@ -307,7 +338,7 @@ class HybridPlanner:
             hit = next((i for i in reversed(range(len(plans))) if verdicts[i].state is CollisionState.COLLISION), None)
             if hit is None:
                 events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
-                return self._discarded(state, now, t0, events, out_of_view=True)
+                return self._discarded(state, now, t0, events, out_of_view=True, p0_W=p0, v_veh_W=v_veh)
             index = verdicts[hit].index
             assert index is not None
             q_c = rollouts[hit].p_W[index]
@@ -323,7 +354,9 @@ class HybridPlanner:
                 # no way out found now; in ESCAPE keep the escape point already held
                 reason = DiscardReason.NO_ESCAPE if found is None else DiscardReason.COLLISION
                 events.append(PatchDiscarded(now, state.mode, reason))
-                return self._discarded(state, now, t0, events, out_of_view=own_out_of_view)
+                return self._discarded(
+                    state, now, t0, events, out_of_view=own_out_of_view, p0_W=p0, v_veh_W=v_veh
+                )
             esc, escape_rollout = found
             # G fired (GOAL -> ESCAPE, or ESCAPE -> ESCAPE); R resets the reference
             events.append(self._switch(now, state, Mode.ESCAPE, x0, esc.point_W))
@@ -336,7 +369,7 @@ class HybridPlanner:
             )
             if escape_rollout is None:
                 events.append(PatchDiscarded(now, state.mode, DiscardReason.COLLISION))
-                return self._discarded(state, now, t0, events)
+                return self._discarded(state, now, t0, events, p0_W=p0, v_veh_W=v_veh)
             rollout = escape_rollout
 
         keep = self._keep(state, rollout)
@@ -344,7 +377,7 @@ class HybridPlanner:
         tail = None
         if keep == self.engine.n_h:
             tail = rollout.patch(len(rollout) - 1, self.yaw_rad).slice(keep)
-        state = replace(state, last_ok_s=now, tail=tail)
+        state = replace(state, last_ok_s=now, tail=tail, trail_W=_extend_trail(state.trail_W, patch.p_W))
         return self._stuck_check(state, now, patch, events)
 
     # ------------------------------------------------------------------ helpers
@@ -414,7 +447,14 @@ class HybridPlanner:
         return int(hits[0]) + 1 if hits.size else n_h
 
     def _discarded(
-        self, state: HybridState, now: float, t0_s: float, events: list[Event], out_of_view: bool = False
+        self,
+        state: HybridState,
+        now: float,
+        t0_s: float,
+        events: list[Event],
+        out_of_view: bool = False,
+        p0_W: NDArray[np.float64] | None = None,
+        v_veh_W: NDArray[np.float64] | None = None,
     ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
         """No admissible rollout.
 
@@ -422,14 +462,81 @@ class HybridPlanner:
         checked tail if it continues the queue: it was checked, against the frame it
         was planned with, and it keeps the vehicle moving along the same law (toward
         the escape point, typically, which a closer camera can no longer see whole).
-        Otherwise nothing: the streamer brakes and holds.
+        When nothing has been admissible for ``escape.backout_after_s`` and the
+        vehicle is at rest, back out (:meth:`_backout`). Otherwise nothing: the
+        streamer brakes and holds.
         """
         tail = state.tail
         state = replace(state, tail=None)
         if out_of_view and tail is not None and abs(float(tail.t_s[0]) - (t0_s + self.cfg.t_s_s)) < 0.5 * self.cfg.t_s_s:
             events.append(TailQueued(now, state.mode, len(tail)))
             return self._stuck_check(replace(state, last_ok_s=now), now, tail, events)
+        ecfg = self.cfg.escape
+        if (
+            ecfg.backout_m > 0.0
+            and p0_W is not None
+            and v_veh_W is not None
+            and now - state.last_ok_s >= ecfg.backout_after_s
+            and float(np.linalg.norm(v_veh_W)) <= self.cfg.stop_speed_m_s
+        ):
+            backed = self._backout(state, now, t0_s, p0_W, events)
+            if backed is not None:
+                return self._stuck_check(backed[0], now, backed[1], events)
         return self._stuck_check(state, now, None, events)
+
+    def _backout(
+        self, state: HybridState, now: float, t0_s: float, p0_W: NDArray[np.float64], events: list[Event]
+    ) -> tuple[HybridState, Trajectory] | None:
+        """Retrace up to ``escape.backout_m`` of the trail, from its point nearest ``p0_W``.
+
+        A forward camera at rest close in front of obstacles sees neither beside
+        itself (every sideways shield is OUT_OF_VIEW) nor past them: the search fails
+        frame after frame on the same view. The trail behind was checked FREE when it
+        was planned, so it is flown again backwards, at rest to rest, and the next
+        search sees the pocket from further back, wider. The escape point held, whose
+        way was blocked, is remembered as a dead end; the trail is consumed, so
+        repeated back-outs go further back until it is used up. None when less than
+        one trail step is left, or after ``escape.backout_max`` back-outs.
+        """
+        trail = state.trail_W
+        if trail.shape[0] < 2 or state.backouts >= self.cfg.escape.backout_max:
+            return None
+        i_near = int(np.argmin(np.einsum("ij,ij->i", trail - p0_W, trail - p0_W)))
+        back = trail[i_near::-1]
+        seg = np.linalg.norm(np.diff(np.vstack([p0_W, back]), axis=0), axis=1)
+        reach = np.cumsum(seg)
+        n_back = int(np.searchsorted(reach, self.cfg.escape.backout_m)) + 1
+        n_back = min(n_back, back.shape[0])
+        if reach[n_back - 1] < _TRAIL_STEP_M:
+            return None
+        path = np.vstack([p0_W, back[:n_back]])
+        patch = retrace(
+            path,
+            t0_s,
+            self.cfg.t_s_s,
+            min(self.cfg.escape.backout_speed_m_s, self.cfg.limits.v_max_m_s),
+            self.cfg.limits.a_max_m_s2 / 2.0,
+            self.yaw_rad,
+        )
+        memory = self._recall(state, now)
+        if state.mode is Mode.ESCAPE:
+            memory = memory + ((now, state.reference_W.copy()),)
+        events.append(BackedOut(now, state.mode, path[-1].copy(), float(reach[n_back - 1])))
+        # the trail up to the back-out's end stays (a further back-out continues it)
+        new_trail = trail[: i_near - n_back + 2]
+        # going back is the way on: the progress clock restarts from the retrace's end
+        # (at most backout_max times, so a pocket cannot be re-entered forever)
+        state = replace(
+            state,
+            last_ok_s=now,
+            memory=memory,
+            trail_W=new_trail,
+            tail=None,
+            backouts=state.backouts + 1,
+            best_distance_m=float(np.linalg.norm(state.goal.p_W - path[-1])),
+            last_progress_s=float(patch.t_s[-1]),
+        )
+        return state, patch
 
     def _stuck_check(
         self, state: HybridState, now: float, patch: Trajectory | None, events: list[Event]
@@ -439,3 +546,20 @@ class HybridPlanner:
             return state, patch, tuple(events)
         events.append(Stuck(now, found[0], found[1]))
         return replace(state, outcome=Outcome.STUCK), None, tuple(events)
+
+
+def _extend_trail(trail_W: NDArray[np.float64], p_W: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``trail_W`` (M, 3) with the points of ``p_W`` (N, 3) that lie a trail step on, capped."""
+    out = [trail_W] if trail_W.shape[0] else []
+    last = trail_W[-1] if trail_W.shape[0] else None
+    picked = []
+    for p in p_W:
+        if last is None or float(np.sum((p - last) ** 2)) >= _TRAIL_STEP_M**2:
+            picked.append(p)
+            last = p
+    if picked:
+        out.append(np.array(picked))
+    if not out:
+        return trail_W
+    merged = np.vstack(out)
+    return merged[-_TRAIL_POINTS:]

@@ -35,7 +35,7 @@ from app.perception.collision import CollisionChecker, CollisionState
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.trajectory import Trajectory
 
-__all__ = ["Rollout", "RolloutEngine", "RolloutCheck", "check_rollout", "check_rollouts", "near_field_depth_m", "horizon_steps"]
+__all__ = ["Rollout", "RolloutEngine", "RolloutCheck", "check_rollout", "check_rollouts", "near_field_depth_m", "horizon_steps", "retrace"]
 
 
 def horizon_steps(duration_s: float, t_s_s: float) -> int:
@@ -352,3 +352,72 @@ def check_rollouts(checker: CollisionChecker, frame: DepthFrame, rollouts: list[
             i = int(bad[0]) + blind
             out.append(RolloutCheck(CollisionState(int(states[i])), i, states, blind))
     return out
+
+
+def retrace(
+    path_W: ArrayLike, t0_s: float, t_s_s: float, v_max_m_s: float, a_max_m_s2: float, yaw_rad: float
+) -> Trajectory:
+    """A rest-to-rest trajectory along a polyline, at a trapezoidal speed profile.
+
+    Used to back out along the path already flown (every vertex was on a patch that
+    was collision-checked when it was planned), where a straight-line law could cut
+    a corner into an obstacle the camera no longer sees.
+
+    Parameters
+    ----------
+    path_W : (M, 3) array_like
+        Vertices in F_W, metres, in the order to fly them (M >= 2).
+    t0_s : float
+        Time of the start (sample 0, at vertex 0 at rest, is not included), seconds.
+    t_s_s : float
+        Sample period, seconds.
+    v_max_m_s, a_max_m_s2 : float
+        Cruise speed along the path (m/s) and the acceleration of the ramps (m/s^2).
+    yaw_rad : float
+        Heading of every sample in F_W.
+
+    Returns
+    -------
+    Trajectory
+        Samples at ``t0 + k T_s``, k >= 1, ending at the last vertex at rest; the
+        acceleration is the along-path one (the turns at vertices are not
+        fed forward: the speeds are low).
+    """
+    P = np.asarray(path_W, dtype=float)
+    if P.ndim != 2 or P.shape[0] < 2 or P.shape[1] != 3 or not np.isfinite(P).all():
+        raise PlanningError(f"path_W must be a finite (M >= 2, 3) array, got shape {P.shape}")
+    if not (v_max_m_s > 0 and a_max_m_s2 > 0 and t_s_s > 0 and math.isfinite(t0_s)):
+        raise PlanningError("retrace needs v_max, a_max, T_s > 0 and a finite t0")
+    seg = np.diff(P, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    keep = seg_len > 1e-9
+    seg, seg_len = seg[keep], seg_len[keep]
+    if seg_len.size == 0:
+        raise PlanningError("path_W has no length")
+    s_cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    length = float(s_cum[-1])
+    # trapezoid (a triangle when the path is too short to reach v_max)
+    v_top = min(v_max_m_s, math.sqrt(a_max_m_s2 * length))
+    t_ramp = v_top / a_max_m_s2
+    t_total = 2.0 * t_ramp + (length - v_top * t_ramp) / v_top
+    n = max(1, int(math.ceil(t_total / t_s_s - 1e-9)))
+    t = t_s_s * np.arange(1, n + 1)
+    t = np.minimum(t, t_total)
+    s = np.where(
+        t < t_ramp,
+        0.5 * a_max_m_s2 * t**2,
+        np.where(
+            t < t_total - t_ramp,
+            0.5 * v_top * t_ramp + v_top * (t - t_ramp),
+            length - 0.5 * a_max_m_s2 * (t_total - t) ** 2,
+        ),
+    )
+    s_dot = np.where(t < t_ramp, a_max_m_s2 * t, np.where(t < t_total - t_ramp, v_top, a_max_m_s2 * (t_total - t)))
+    s_ddot = np.where(t < t_ramp, a_max_m_s2, np.where(t < t_total - t_ramp, 0.0, -a_max_m_s2))
+    s_ddot[-1] = 0.0
+    s = np.clip(s, 0.0, length)
+    k = np.clip(np.searchsorted(s_cum, s, side="right") - 1, 0, seg.shape[0] - 1)
+    u = seg / seg_len[:, None]
+    p = P[:-1][keep][k] + u[k] * (s - s_cum[k])[:, None]
+    return Trajectory(t0_s + t, p, u[k] * s_dot[:, None], u[k] * s_ddot[:, None], np.full(n, float(yaw_rad)))
+

@@ -7,7 +7,7 @@ import pytest
 
 from app.config import CameraConfig, EscapeConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
-from app.planning.hybrid import HybridPlanner
+from app.planning.hybrid import BackedOut, HybridPlanner
 from app.planning.lqr import LawMode
 from app.planning.protocol import (
     CollisionPredicted,
@@ -271,3 +271,46 @@ def test_a_flight_past_an_obstacle_reaches_the_goal_with_clearance() -> None:
     path = np.array(path)
     beside = path[np.abs(path[:, 0] - 5.0) <= 0.25 + 0.17]
     assert len(beside) and np.all(np.abs(beside[:, 1]) >= 0.5 + 0.17)  # body radius clear of the box
+
+
+def test_blocked_at_rest_backs_out_along_the_flown_path() -> None:
+    # a wall across the path with no way around: after backout_after_s without an
+    # admissible patch, at rest, the planner retraces the trail it flew (and only it)
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st, patch, _ = pl.step(st, _vs(0.0), _render((0, 0, 1.5)), None)  # free space: a patch
+    assert patch is not None and st.trail_W.shape[0] >= 2
+    trail = st.trail_W.copy()
+    p_end = patch.p_W[-1]
+    wall = _render(p_end, wall_x=p_end[0] + 0.9)
+    t = 0.5 * CFG.escape.backout_after_s
+    st, patch, events = pl.step(st, _vs(t, p_end), wall, None)
+    assert patch is None  # refused for less than backout_after_s: brake and hold
+    assert not any(isinstance(e, BackedOut) for e in events)
+    t += CFG.escape.backout_after_s
+    st, patch, events = pl.step(st, _vs(t, p_end), wall, None)
+    backed = [e for e in events if isinstance(e, BackedOut)]
+    assert patch is not None and len(backed) == 1 and st.backouts == 1
+    # the trail (under 1 m, shorter than backout_m) is retraced back to its start
+    trail_m = float(np.linalg.norm(np.diff(np.vstack([p_end, trail[::-1]]), axis=0), axis=1).sum())
+    assert trail_m < CFG.escape.backout_m
+    assert backed[0].length_m == pytest.approx(trail_m, abs=1e-9)
+    d = np.linalg.norm(patch.p_W[:, None, :] - trail[None, :, :], axis=2).min(axis=1)
+    assert d.max() < 0.11  # every retraced point lies on the trail
+    np.testing.assert_allclose(patch.p_W[-1], trail[0], atol=1e-9)
+    np.testing.assert_allclose(patch.v_W[-1], 0.0, atol=1e-9)
+    assert st.outcome is Outcome.RUNNING and st.mode is Mode.GOAL
+
+
+def test_the_thesis_preset_never_backs_out() -> None:
+    pl = _planner(THESIS)
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st, patch, _ = pl.step(st, _vs(0.0), _render((0, 0, 1.5)), None)
+    p_end = patch.p_W[-1]
+    wall = _render(p_end, wall_x=p_end[0] + 0.9)
+    t = 0.0
+    while st.outcome is Outcome.RUNNING:
+        t += 0.5
+        st, patch, events = pl.step(st, _vs(t, p_end), wall, None)
+        assert patch is None and not any(isinstance(e, BackedOut) for e in events)
+    assert st.outcome is Outcome.STUCK

@@ -140,3 +140,30 @@ def test_a_sideways_move_in_the_near_field_is_never_skipped_as_blind() -> None:
     v = check_rollout(checker, _wall_frame(8.0), r)
     assert v.state is CollisionState.OUT_OF_VIEW
     assert np.all(np.abs(r.p_W[: v.blind, 1]) <= 0.5 * ShieldConfig().psi_y_m)
+
+
+def test_retrace_follows_the_polyline_rest_to_rest_within_the_limits() -> None:
+    from app.planning.patches import retrace
+
+    path = np.array([[0.0, 0.0, 1.5], [-1.0, 0.0, 1.5], [-1.0, -0.5, 1.5]])
+    tr = retrace(path, 3.0, 0.02, 0.6, 1.0, 0.25)
+    np.testing.assert_allclose(tr.t_s, 3.0 + 0.02 * np.arange(1, len(tr) + 1))
+    np.testing.assert_allclose(tr.p_W[-1], path[-1], atol=1e-12)
+    np.testing.assert_allclose(tr.v_W[-1], 0.0, atol=1e-12)
+    # on one of the two segments at every sample
+    on_first = (np.abs(tr.p_W[:, 1]) < 1e-12) & (tr.p_W[:, 0] <= 1e-12) & (tr.p_W[:, 0] >= -1.0 - 1e-12)
+    on_second = np.abs(tr.p_W[:, 0] + 1.0) < 1e-12
+    assert np.all(on_first | on_second)
+    assert np.linalg.norm(tr.v_W, axis=1).max() <= 0.6 + 1e-9
+    assert np.abs(np.diff(np.linalg.norm(tr.v_W, axis=1))).max() <= 1.0 * 0.02 + 1e-9
+    # 1.5 m at 0.6 m/s with 0.6 s ramps: 1.5 / 0.6 + 0.6 = 3.1 s
+    assert len(tr) == 155
+    np.testing.assert_array_equal(tr.yaw_rad, 0.25)
+
+
+def test_retrace_refuses_a_path_without_length() -> None:
+    from app.errors import PlanningError
+    from app.planning.patches import retrace
+
+    with pytest.raises(PlanningError):
+        retrace([[1.0, 0.0, 1.5], [1.0, 0.0, 1.5]], 0.0, 0.02, 0.6, 1.0, 0.0)
