@@ -41,6 +41,8 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.offboard import AccelerationNed, PositionNedYaw, VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode as MavFlightMode
 from mavsdk.plugins.telemetry import LandedState as MavLandedState
+from mavsdk.logging import LogLevel as MavLogLevel
+from mavsdk.logging import log_subscribe as _mavsdk_log_subscribe
 
 from app.errors import VehicleError
 from app.frames import flu_to_ned, ned_to_flu, yaw_flu_to_ned_deg
@@ -73,6 +75,20 @@ _ARM_RETRY = {
 }
 
 T = TypeVar("T")
+
+_mavsdk_log = logging.getLogger("mavsdk")
+_LOG_LEVELS = {
+    MavLogLevel.DEBUG: logging.DEBUG,
+    MavLogLevel.INFO: logging.INFO,
+    MavLogLevel.WARN: logging.WARNING,
+    MavLogLevel.ERROR: logging.ERROR,
+}
+
+
+def _route_mavsdk_log(level: Any, message: str, file: str | None, line: int) -> bool:
+    """MAVSDK's own log lines go to the ``mavsdk`` Python logger, not raw to the terminal."""
+    _mavsdk_log.log(_LOG_LEVELS.get(level, logging.INFO), "%s", message)
+    return True  # handled: suppress the library's default printing
 
 
 def R_WB_from_quaternion_ned(w: float, x: float, y: float, z: float) -> NDArray[np.float64]:
@@ -297,6 +313,7 @@ class MavsdkVehicle:
         """
         if self._mavsdk is not None:
             return
+        _mavsdk_log_subscribe(_route_mavsdk_log)
         try:
             self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
             await self._mavsdk.add_any_connection(self.url)
