@@ -4,7 +4,7 @@
 #   docker run --rm depthpilot check missions/obstacle_field.yaml
 #   docker run --rm depthpilot sweep missions/obstacle_field.yaml --seeds 0:20 --workers 2 --out /tmp/sweep --json
 #
-# Every dependency ships as a manylinux wheel (mavsdk bundles mavsdk_server, pyzmq
+# Every dependency ships as a manylinux wheel (mavsdk 4 bundles libcmavsdk, pyzmq
 # bundles libzmq, opencv is the headless build), so the slim image needs no apt packages.
 FROM python:3.11-slim
 

@@ -45,8 +45,11 @@ services:
     # MAVSDK waits for PX4's heartbeat and arming is retried until PX4 accepts it, so
     # start order is enough; the run's log stays in the container:
     #   docker compose -f docker/compose.yaml cp app:/opt/depthpilot/runs ./runs
+    # With --connect a run waits for the operator's arm by default; this is SITL, so
+    # --no-wait-arm flies at once (drop it and `docker compose exec app depthpilot arm`
+    # to rehearse the operator's go).
     command: ["run", "missions/obstacle_field.yaml", "--connect", "udpin://0.0.0.0:14540",
-              "--depth", "tcp://127.0.0.1:5600", "--json"]
+              "--depth", "tcp://127.0.0.1:5600", "--no-wait-arm", "--json"]
 
   # a lockstep sweep needs no PX4:
   #   docker compose -f docker/compose.yaml run --rm sweep
