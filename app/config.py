@@ -29,6 +29,7 @@ from app.errors import ConfigError
 __all__ = [
     "CameraConfig",
     "ShieldConfig",
+    "ShieldFacing",
     "VehicleConfig",
     "LqrConfig",
     "LimitsConfig",
@@ -114,11 +115,27 @@ class CameraConfig(_Model):
         return self
 
 
+class ShieldFacing(str, Enum):
+    """Which way the shield square faces.
+
+    WORLD_X: the thesis's square in the y-z plane of F_W (right for a camera that
+    keeps facing +x). HEADING: the same square in the frame F_W turned by the yaw
+    psi (eq. 2.1) of the vehicle at capture of the depth frame, so it always faces
+    the camera; the two are the same at psi = 0. A yawing vehicle needs HEADING: a
+    world-x shield seen from psi near 90 deg is edge-on, covers few pixels and would
+    count FREE.
+    """
+
+    WORLD_X = "world_x"
+    HEADING = "heading"
+
+
 class ShieldConfig(_Model):
     """The square shield s(q) of thesis section 3.2.
 
     A square in the y-z plane of F_W at x = q_x + psi_x_m, half sizes psi_y_m (y)
-    and psi_z_m (z): the vehicle plus a margin.
+    and psi_z_m (z): the vehicle plus a margin. With ``facing: heading`` the same
+    square in F_W turned by the capture yaw (:class:`ShieldFacing`).
     """
 
     psi_x_m: PosFloat = 0.25
@@ -128,6 +145,7 @@ class ShieldConfig(_Model):
     # many pixels (a min filter); a hole with no valid neighbour counts as an obstacle
     # at the lens. 0 treats every hole as an obstacle.
     hole_fill_px: Annotated[int, Field(ge=0, le=16)] = 2
+    facing: ShieldFacing = ShieldFacing.WORLD_X
 
 
 class VehicleConfig(_Model):
@@ -228,6 +246,17 @@ class EscapeConfig(_Model):
     backout_after_s: PosFloat = 1.0
     backout_speed_m_s: PosFloat = 0.6
     backout_max: Annotated[int, Field(ge=0, le=50)] = 6
+    # heading as part of the plan: each sample's yaw turns toward its horizontal
+    # velocity when faster than yaw_follow_speed_m_s, at most yaw_rate_max_deg_s, and
+    # holds below it (0 m/s: fixed heading, the thesis). The shield then faces the
+    # capture heading (ShieldFacing.HEADING, set by the planner).
+    yaw_follow_speed_m_s: NonNegFloat = 0.0
+    yaw_rate_max_deg_s: Annotated[float, Field(gt=0.0, le=360.0)] = 90.0
+    # no admissible patch at rest for backout_after_s (and slower than a quarter of
+    # stop_speed_m_s): turn in place to the goal heading, then to it +-yaw_scan_deg
+    # (degrees, the goal line's side first), and search from each view before
+    # backing out (0: no scan, the thesis)
+    yaw_scan_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 0.0
 
     @classmethod
     def thesis(cls) -> "EscapeConfig":
@@ -241,17 +270,29 @@ class EscapeConfig(_Model):
             margin_planes=0,
             exit_when_goal_free=False,
             backout_m=0.0,
+            yaw_follow_speed_m_s=0.0,
+            yaw_scan_deg=0.0,
         )
 
 
 class ApfConfig(_Model):
-    """Artificial potential field baseline (thesis section 5.5)."""
+    """Artificial potential field baseline (thesis section 5.5).
+
+    Attraction quadratic within ``d_star_m`` of the goal and conic (bounded, of
+    magnitude ``zeta d_star``) beyond; repulsion within ``rho_0_m`` of each obstacle
+    point seen. Each waypoint lies ``step_m`` ahead along the force direction, turned
+    back if needed to within ``max_heading_deg`` of the camera axis as seen from the
+    vehicle (the vehicle does not yaw: from rest, a rollout more than about 23 deg off
+    the axis leaves the view beside the near field and can never be checked).
+    """
 
     zeta: PosFloat = 1.0  # attractive gain
-    eta: PosFloat = 1.0  # repulsive gain
-    rho_0_m: PosFloat = 2.0  # influence distance
+    eta: PosFloat = 0.3  # repulsive gain
+    rho_0_m: PosFloat = 2.5  # influence distance
+    d_star_m: PosFloat = 1.0  # quadratic / conic attraction switch
     waypoint_rate_hz: PosFloat = 2.0
-    step_m: PosFloat = 0.5
+    step_m: PosFloat = 2.0  # waypoint distance ahead (beyond the near field)
+    max_heading_deg: Annotated[float, Field(gt=0, lt=90)] = 20.0
 
 
 class PlannerConfig(_Model):

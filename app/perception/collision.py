@@ -3,8 +3,11 @@
 The shield
 ----------
 For a query point q in F_W the shield s(q) is the square in the world y-z plane at
-``x = q_x + psi_x`` with half sizes ``psi_y`` (along y) and ``psi_z`` (along z). It is
-moved into the camera frame with the pose the frame was captured at
+``x = q_x + psi_x`` with half sizes ``psi_y`` (along y) and ``psi_z`` (along z). With
+``ShieldConfig.facing = HEADING`` it is the same square in the shield frame F_S, F_W
+turned about z by the yaw psi (eq. 2.1) of the pose the frame was captured at:
+normal ``n = R_WS e_x``, at ``q + psi_x n``, half sizes along ``R_WS e_y`` and z
+(:func:`shield_rotation_WS`; F_S = F_W for WORLD_X). It is moved into the camera frame with the pose the frame was captured at
 (:meth:`CameraModel.world_to_camera`) and projected with eq. 3.1; its image is a convex
 quadrilateral for any pose that keeps it in front of the camera.
 
@@ -40,8 +43,8 @@ Depth policy (``effective_depth``)
 The fast path
 -------------
 The tilted, pixel-varying comparison ``D(r) > z_T(r)`` is rewritten exactly as one
-threshold per shield: the shield is the plane world ``x = x_s``, and the ray of pixel r
-reaches world x ``p_WC_x + D(r) g(r)`` (``g`` the world-x component of the ray), so the
+threshold per shield: the shield is the plane ``x = x_s`` of F_S, and the ray of pixel r
+reaches x ``p_WC_x + D(r) g(r)`` in F_S (``g`` the F_S-x component of the ray), so the
 pixel is clear iff that reach exceeds ``x_s`` (see :class:`PreparedFrame`). Per frame
 (:meth:`CollisionChecker.prepare`, a few ms at 640x360): the reach image, a 2-D sparse
 table of its minima over ``block_px`` blocks and 1-D sparse tables along each row.
@@ -58,7 +61,8 @@ Per shield, vectorised over all N points:
 The answer is exact, equal to :mod:`app.perception.reference` point for point (the
 property tests check this on random poses, cameras, scenes and corrupted depth); no
 stage is conservative. Note the thesis's shield lies in the world y-z plane: a vehicle
-yawed near 90 degrees sees it edge-on, where it covers few or no pixel centres.
+yawed near 90 degrees sees it edge-on, where it covers few or no pixel centres (and
+counts FREE): a yawing vehicle must use the HEADING shield, which always faces it.
 """
 
 from __future__ import annotations
@@ -70,8 +74,9 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from app.config import ShieldConfig
+from app.config import ShieldConfig, ShieldFacing
 from app.errors import DepthFrameError, PerceptionError
+from app.frames import euler_zxy_from_R, rot_z
 from app.perception.camera import CameraModel, DepthFrame
 
 __all__ = [
@@ -81,6 +86,7 @@ __all__ = [
     "effective_depth",
     "first_collision",
     "shield_corners_W",
+    "shield_rotation_WS",
     "shield_view_state",
 ]
 
@@ -171,13 +177,41 @@ def effective_depth(depth_m: NDArray[np.float32], camera: CameraModel, hole_fill
     return out
 
 
-def shield_corners_W(q_W: NDArray[np.float64], shield: ShieldConfig) -> NDArray[np.float64]:
+def shield_rotation_WS(shield: ShieldConfig, R_WB: ArrayLike) -> NDArray[np.float64]:
+    """Orientation R_WS of the shield frame F_S in F_W for a frame captured at ``R_WB``.
+
+    Identity for ``ShieldFacing.WORLD_X`` (the thesis); ``R_z(psi)`` with psi the yaw
+    of eq. 2.1 of ``R_WB`` for ``ShieldFacing.HEADING``.
+
+    Parameters
+    ----------
+    shield : ShieldConfig
+    R_WB : (3, 3) float
+        Body attitude at capture.
+
+    Returns
+    -------
+    (3, 3) float
+        Rotation F_S -> F_W; the shield square lies in the y-z plane of F_S.
+    """
+    if shield.facing is ShieldFacing.WORLD_X:
+        return np.eye(3)
+    if shield.facing is ShieldFacing.HEADING:
+        return rot_z(euler_zxy_from_R(R_WB)[2])
+    raise PerceptionError(f"unknown shield facing {shield.facing!r}")
+
+
+def shield_corners_W(
+    q_W: NDArray[np.float64], shield: ShieldConfig, R_WS: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
     """The four corners of s(q) in F_W, in order around the square.
 
     Parameters
     ----------
     q_W : (N, 3) float
         Query points in F_W, metres.
+    R_WS : (3, 3) float, optional
+        Shield frame (:func:`shield_rotation_WS`); identity (the thesis) by default.
 
     Returns
     -------
@@ -186,6 +220,7 @@ def shield_corners_W(q_W: NDArray[np.float64], shield: ShieldConfig) -> NDArray[
         metres in F_W.
     """
     q = np.asarray(q_W, dtype=float)
+    R = np.eye(3) if R_WS is None else np.asarray(R_WS, dtype=float)
     offs = np.array(
         [
             [shield.psi_x_m, shield.psi_y_m, shield.psi_z_m],
@@ -194,7 +229,7 @@ def shield_corners_W(q_W: NDArray[np.float64], shield: ShieldConfig) -> NDArray[
             [shield.psi_x_m, shield.psi_y_m, -shield.psi_z_m],
         ]
     )
-    return q[:, None, :] + offs[None, :, :]
+    return q[:, None, :] + (offs @ R.T)[None, :, :]
 
 
 def shield_view_state(
@@ -241,7 +276,9 @@ def shield_view_state(
 class PreparedFrame:
     """Per-frame precomputation of :class:`CollisionChecker` (build with ``prepare``).
 
-    The key quantity is the image ``X`` of world-x reach: for pixel r with ray
+    Everything here is in the shield frame F_S (:func:`shield_rotation_WS`; F_W for
+    the thesis's shield): "world x" below is F_S's x. The key quantity is the image
+    ``X`` of world-x reach: for pixel r with ray
     ``r_C = (x, y, 1)`` and effective depth D(r), the hit point lies at world
     ``x = p_WC_x + D(r) g(r)`` with ``g(r) = (R_WC @ r_C)_x``. A shield plane at world
     ``x_s`` is hit along that ray at optical depth ``z_T(r) = h / g(r)`` with
@@ -262,14 +299,16 @@ class PreparedFrame:
         along ``sign`` * world x, so that such pixels never certify anything).
     sign : float
         +1.0 or -1.0.
+    R_SW : (3, 3) float
+        F_W -> F_S rotation; query points enter as ``R_SW @ q_W``.
     A_CW : (3, 3) float
-        World-to-camera rotation, ``p_C = A_CW @ p_W + b_C``.
+        Shield-frame-to-camera rotation, ``p_C = A_CW @ p_S + b_C``.
     b_C : (3,) float
         Translation of that map, metres.
     R_WC : (3, 3) float
-        Camera orientation in the world (for per-pixel rays).
+        Camera orientation in F_S (for per-pixel rays).
     p_WC_W : (3,) float
-        Camera origin in the world, metres.
+        Camera origin in F_S, metres.
     block_px : int
         Side of the blocks of the 2-D sparse table.
     table : (LY, LX, Hb, Wb) float32
@@ -284,6 +323,7 @@ class PreparedFrame:
     depth_eff_m: NDArray[np.float32]
     reach_m: NDArray[np.float32]
     sign: float
+    R_SW: NDArray[np.float64]
     A_CW: NDArray[np.float64]
     b_C: NDArray[np.float64]
     R_WC: NDArray[np.float64]
@@ -459,10 +499,13 @@ class CollisionChecker:
         self._check_camera(frame)
         cam = self.camera
         d_eff = effective_depth(frame.depth_m, cam, self.shield.hole_fill_px)
-        R_WB = frame.R_WB
+        # work in the shield frame F_S: the pose turned by R_SW (identity: the thesis)
+        R_SW = shield_rotation_WS(self.shield, frame.R_WB).T
+        R_WB = R_SW @ frame.R_WB
+        p_WB = R_SW @ frame.p_WB_W
         A_CW = cam.R_CB @ R_WB.T
-        b_C = -(cam.R_CB @ (R_WB.T @ frame.p_WB_W + cam.p_BC_B))
-        R_WC, p_WC_W = cam.camera_pose_W(R_WB, frame.p_WB_W)
+        b_C = -(cam.R_CB @ (R_WB.T @ p_WB + cam.p_BC_B))
+        R_WC, p_WC_W = cam.camera_pose_W(R_WB, p_WB)
         sign = 1.0 if R_WC[0, 2] >= 0.0 else -1.0
         # g(r): world-x component of R_WC @ (x, y, 1), separable in x and y
         g = (sign * R_WC[0, 0]) * self._x_r[None, :] + ((sign * R_WC[0, 1]) * self._y_r + sign * R_WC[0, 2])[:, None]
@@ -481,6 +524,7 @@ class CollisionChecker:
             depth_eff_m=d_eff,
             reach_m=reach,
             sign=sign,
+            R_SW=R_SW,
             A_CW=A_CW,
             b_C=b_C,
             R_WC=R_WC,
@@ -522,6 +566,7 @@ class CollisionChecker:
         if not np.isfinite(q).all():
             raise PerceptionError("q_W contains NaN or inf")
         pf = self.prepare(frame)
+        q = q @ pf.R_SW.T  # into the shield frame
         out = np.full(q.shape[0], CollisionState.OUT_OF_VIEW, dtype=np.int8)
         if q.shape[0] == 0:
             return out

@@ -1,7 +1,8 @@
 """Dense reference P(q): the definition of :mod:`app.perception.collision`, read literally.
 
 Each query point on its own; every pixel's ray is intersected with the shield square
-in F_W; no bounding box, no precomputation beyond the depth policy. It is slow (a full
+in F_W (the plane of :func:`~app.perception.collision.shield_rotation_WS`, in world
+coordinates, not the fast checker's shield frame); no bounding box, no precomputation beyond the depth policy. It is slow (a full
 image of ray tests per point) and exists to be obviously right: the property tests use
 it as the oracle of :class:`~app.perception.collision.CollisionChecker`, and
 ``depthpilot bench perception`` measures the fast checker against it.
@@ -14,7 +15,13 @@ from numpy.typing import ArrayLike, NDArray
 
 from app.config import ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.collision import CollisionState, effective_depth, shield_corners_W, shield_view_state
+from app.perception.collision import (
+    CollisionState,
+    effective_depth,
+    shield_corners_W,
+    shield_rotation_WS,
+    shield_view_state,
+)
 
 __all__ = ["reference_check", "reference_check_point"]
 
@@ -37,18 +44,23 @@ def reference_check_point(
     """
     cam: CameraModel = frame.camera
     q = np.asarray(q_W, dtype=float)
-    corners_C = cam.world_to_camera(shield_corners_W(q[None, :], shield), frame.R_WB, frame.p_WB_W)
+    R_WS = shield_rotation_WS(shield, frame.R_WB)
+    corners_C = cam.world_to_camera(shield_corners_W(q[None, :], shield, R_WS), frame.R_WB, frame.p_WB_W)
     in_view = shield_view_state(corners_C, cam)[0]
     if not in_view[0]:
         return CollisionState.OUT_OF_VIEW
     d = effective_depth(frame.depth_m, cam, shield.hole_fill_px) if depth_eff_m is None else depth_eff_m
     R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
     rays_W = cam.pixel_rays() @ R_WC.T  # (H, W, 3): R_WC @ r_C, r_C with z = 1
-    x_s = q[0] + shield.psi_x_m  # the shield plane (world x)
+    # the shield plane: normal n through q + psi_x n, in-plane axes e_y and e_z of F_S
+    # (n = world x for the thesis's shield)
+    n_W, ey_W, ez_W = R_WS[:, 0], R_WS[:, 1], R_WS[:, 2]
+    c_W = q + shield.psi_x_m * n_W
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = (x_s - p_WC_W[0]) / rays_W[..., 0]  # ray parameter == optical depth z_T(r)
-        hy = p_WC_W[1] + t * rays_W[..., 1] - q[1]
-        hz = p_WC_W[2] + t * rays_W[..., 2] - q[2]
+        t = float((c_W - p_WC_W) @ n_W) / (rays_W @ n_W)  # ray parameter == optical depth z_T(r)
+        hit_W = p_WC_W + t[..., None] * rays_W - c_W
+        hy = hit_W @ ey_W
+        hz = hit_W @ ez_W
         covered = (t > 0) & (np.abs(hy) <= shield.psi_y_m) & (np.abs(hz) <= shield.psi_z_m)
         blocked = covered & ~(d > t)
     return CollisionState.COLLISION if blocked.any() else CollisionState.FREE

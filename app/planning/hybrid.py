@@ -33,6 +33,14 @@
 With ``EscapeConfig.thesis()`` every extension is off and the automaton is the
 thesis's.
 
+Heading (an extension, off by default): with ``escape.yaw_follow_speed_m_s`` > 0 each
+patch sample's yaw follows its horizontal velocity, rate-limited, and holds at rest;
+with ``escape.yaw_scan_deg`` > 0 a vehicle blocked at rest turns in place (event
+:class:`YawScan`) and searches escape points around the last colliding point from
+the new view. The body is a sphere for the collision model, so the yaw never changes
+the space a checked trajectory occupies; it moves the camera, and the check then
+uses the shield facing the capture heading.
+
 A rollout that leaves the camera's view (OUT_OF_VIEW) is discarded without a mode
 change (section 4.1). Guards are evaluated on the planned state: at the start of a
 step on the queued end state, and inside a rollout, where the kept patch is cut at
@@ -53,13 +61,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from numpy.typing import NDArray
 
-from app.config import PlannerConfig, ShieldConfig
+from app.config import PlannerConfig, ShieldConfig, ShieldFacing
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
 from app.planning.lqr import LawMode, design
-from app.planning.patches import Rollout, RolloutEngine, check_rollout, check_rollouts, retrace
+from app.planning.patches import Rollout, RolloutEngine, check_rollout, check_rollouts, follow_yaw, retrace, turn_in_place
 from app.planning.protocol import (
     CollisionPredicted,
     DiscardReason,
@@ -78,13 +86,19 @@ from app.planning.stability import lyapunov_matrix, lyapunov_value
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
 
-__all__ = ["BackedOut", "HybridState", "HybridPlanner", "Mode", "Outcome"]
+__all__ = ["BackedOut", "HybridState", "HybridPlanner", "Mode", "Outcome", "YawScan"]
 
 _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
 # spacing of the remembered flown path (the trail a back-out retraces), metres, and
 # how many of its points are kept (20 m of path)
 _TRAIL_STEP_M = 0.1
 _TRAIL_POINTS = 200
+# a yaw-scan heading closer than this to the current one is skipped, radians, and
+# how long a scan holds its end heading before the next plan, seconds
+_SCAN_SKIP_RAD = math.radians(10.0)
+_SCAN_SETTLE_S = 0.3
+# a yaw scan starts only below this fraction of stop_speed_m_s
+_SCAN_REST_FRACTION = 0.25
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,6 +118,22 @@ class BackedOut(Event):
     mode: Mode
     p_to_W: NDArray[np.float64]
     length_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class YawScan(Event):
+    """No admissible patch at rest: the planner turns in place to look elsewhere.
+
+    Attributes
+    ----------
+    mode : Mode
+    yaw_from_rad, yaw_to_rad : float
+        Heading before and after the turn, radians in F_W.
+    """
+
+    mode: Mode
+    yaw_from_rad: float
+    yaw_to_rad: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,6 +170,11 @@ class HybridState:
         oldest first, metres in F_W: what a back-out retraces (and consumes).
     backouts : int
         Back-outs so far (at most ``escape.backout_max``).
+    scans : int
+        Yaw-scan headings used since the last progress or back-out (``escape.yaw_scan_deg``).
+    last_collision_W : (3,) ndarray or None
+        The last colliding sample found: the anchor of the escape search from the
+        view a yaw scan turned to.
     """
 
     mode: Mode
@@ -155,6 +190,8 @@ class HybridState:
     memory: tuple[tuple[float, NDArray[np.float64]], ...] = ()
     trail_W: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
     backouts: int = 0
+    scans: int = 0
+    last_collision_W: NDArray[np.float64] | None = None
 
 
 def _finite3(name: str, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -175,7 +212,16 @@ class HybridPlanner:
     shield : ShieldConfig
         The shield of the collision check.
     yaw_rad : float
-        Heading of every patch in F_W; 0 keeps the camera facing the goal (+x).
+        Heading of every patch in F_W when the heading is fixed (the thesis); 0 keeps
+        the camera facing the goal (+x).
+
+    Notes
+    -----
+    With ``escape.yaw_follow_speed_m_s`` or ``escape.yaw_scan_deg`` > 0 the heading is
+    part of the plan (the patch samples carry it, :func:`follow_yaw`) and the
+    collision check uses the HEADING shield (:class:`ShieldFacing`) whatever
+    ``shield.facing`` says: a world-x shield seen from a yawed camera is oblique,
+    edge-on near 90 deg, and would count FREE.
     """
 
     def __init__(
@@ -186,8 +232,13 @@ class HybridPlanner:
         self.cfg = cfg
         self.design = design(cfg)
         self.engine = RolloutEngine(cfg, self.design)
+        ecfg = cfg.escape
+        self.yawing = ecfg.yaw_follow_speed_m_s > 0.0 or ecfg.yaw_scan_deg > 0.0
+        if self.yawing and shield.facing is not ShieldFacing.HEADING:
+            shield = shield.model_copy(update={"facing": ShieldFacing.HEADING})
         self.checker = CollisionChecker(camera, shield)
         self.yaw_rad = float(yaw_rad)
+        self.yaw_rate_rad_s = math.radians(ecfg.yaw_rate_max_deg_s)
         self.P = {
             Mode.GOAL: lyapunov_matrix(self.design.goal.A_cl, self.design.goal.Q),
             Mode.ESCAPE: lyapunov_matrix(self.design.escape.A_cl, self.design.escape.Q),
@@ -281,7 +332,7 @@ class HybridPlanner:
         # progress toward the goal, measured on the vehicle (not the plan)
         dist = float(np.linalg.norm(state.goal.p_W - p_veh))
         if dist <= state.best_distance_m - self.cfg.goal_tolerance_m:
-            state = replace(state, best_distance_m=dist, last_progress_s=now)
+            state = replace(state, best_distance_m=dist, last_progress_s=now, scans=0)
 
         # where the next patch starts: the queued end, or the vehicle if the queue is
         # empty or already behind us
@@ -289,6 +340,7 @@ class HybridPlanner:
             t0 = float(queue_end.t_s)
             p0 = _finite3("queue_end.p_W", queue_end.p_W)
             v0 = _finite3("queue_end.v_W", queue_end.v_W)
+            yaw0 = float(queue_end.yaw_rad)
             if t0 - now > self.cfg.replan_lead_s:
                 state = replace(state, last_ok_s=now)
                 return self._stuck_check(state, now, None, events)
@@ -296,6 +348,9 @@ class HybridPlanner:
             t0 = now
             p0 = p_veh
             v0 = _finite3("vehicle_state.v_W", vehicle_state.v_W)
+            yaw0 = float(vehicle_state.yaw_rad)
+        if not self.yawing or not math.isfinite(yaw0):
+            yaw0 = self.yaw_rad
         x0 = np.empty(6)
         x0[0::2] = p0
         x0[1::2] = v0
@@ -336,26 +391,34 @@ class HybridPlanner:
         else:
             # the active law's collision decides where to search; else the GOAL one's
             hit = next((i for i in reversed(range(len(plans))) if verdicts[i].state is CollisionState.COLLISION), None)
-            if hit is None:
+            found = None
+            if hit is None and state.scans > 0 and state.last_collision_W is not None and self._at_rest(v0, v_veh):
+                # a yaw scan turned the camera: search again from the last collision
+                # point, in the new view (the rollout must be checked FREE in it)
+                found = self._escape(frame, state.last_collision_W, t0, p0, v0, state)
+                if found is not None and found[1] is None:
+                    found = None
+            if hit is None and found is None:
                 events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
-                return self._discarded(state, now, t0, events, out_of_view=True, p0_W=p0, v_veh_W=v_veh)
-            index = verdicts[hit].index
-            assert index is not None
-            q_c = rollouts[hit].p_W[index]
-            events.append(CollisionPredicted(now, plans[hit][0], index, q_c.copy()))
-            memory = self._recall(state, now)
-            if state.mode is Mode.ESCAPE and verdicts[-1].state is CollisionState.COLLISION:
-                # the way to this escape point is blocked: remember it as a dead end
-                memory = memory + ((now, state.reference_W.copy()),)
-            state = replace(state, memory=memory)
-            found = self._escape(frame, q_c, t0, p0, v0, state)
+                return self._discarded(state, now, t0, events, out_of_view=True, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
             own_out_of_view = verdicts[-1].state is CollisionState.OUT_OF_VIEW
+            if hit is not None:
+                index = verdicts[hit].index
+                assert index is not None
+                q_c = rollouts[hit].p_W[index]
+                events.append(CollisionPredicted(now, plans[hit][0], index, q_c.copy()))
+                memory = self._recall(state, now)
+                if state.mode is Mode.ESCAPE and verdicts[-1].state is CollisionState.COLLISION:
+                    # the way to this escape point is blocked: remember it as a dead end
+                    memory = memory + ((now, state.reference_W.copy()),)
+                state = replace(state, memory=memory, last_collision_W=q_c.copy())
+                found = self._escape(frame, q_c, t0, p0, v0, state)
             if found is None or (found[1] is None and state.mode is Mode.ESCAPE):
                 # no way out found now; in ESCAPE keep the escape point already held
                 reason = DiscardReason.NO_ESCAPE if found is None else DiscardReason.COLLISION
                 events.append(PatchDiscarded(now, state.mode, reason))
                 return self._discarded(
-                    state, now, t0, events, out_of_view=own_out_of_view, p0_W=p0, v_veh_W=v_veh
+                    state, now, t0, events, out_of_view=own_out_of_view, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0
                 )
             esc, escape_rollout = found
             # G fired (GOAL -> ESCAPE, or ESCAPE -> ESCAPE); R resets the reference
@@ -369,18 +432,61 @@ class HybridPlanner:
             )
             if escape_rollout is None:
                 events.append(PatchDiscarded(now, state.mode, DiscardReason.COLLISION))
-                return self._discarded(state, now, t0, events, p0_W=p0, v_veh_W=v_veh)
+                return self._discarded(state, now, t0, events, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
             rollout = escape_rollout
 
         keep = self._keep(state, rollout)
-        patch = rollout.patch(keep, self.yaw_rad)
+        yaw = self._yaw(rollout, yaw0)
+        patch = rollout.patch(keep, yaw)
         tail = None
         if keep == self.engine.n_h:
-            tail = rollout.patch(len(rollout) - 1, self.yaw_rad).slice(keep)
+            tail = rollout.patch(len(rollout) - 1, yaw).slice(keep)
         state = replace(state, last_ok_s=now, tail=tail, trail_W=_extend_trail(state.trail_W, patch.p_W))
         return self._stuck_check(state, now, patch, events)
 
     # ------------------------------------------------------------------ helpers
+
+    def _at_rest(self, v0_W: NDArray[np.float64], v_veh_W: NDArray[np.float64]) -> bool:
+        lim = self.cfg.stop_speed_m_s
+        return float(np.linalg.norm(v0_W)) <= lim and float(np.linalg.norm(v_veh_W)) <= lim
+
+    def _yaw(self, rollout: Rollout, yaw0_rad: float) -> float | NDArray[np.float64]:
+        """Headings of the rollout's samples: fixed, held, or following the velocity."""
+        if not self.yawing:
+            return self.yaw_rad
+        ecfg = self.cfg.escape
+        if ecfg.yaw_follow_speed_m_s <= 0.0:
+            return yaw0_rad
+        return follow_yaw(rollout.v_W, yaw0_rad, ecfg.yaw_follow_speed_m_s, self.yaw_rate_rad_s, self.cfg.t_s_s)
+
+    def _scan(
+        self, state: HybridState, now: float, t0_s: float, p0_W: NDArray[np.float64], yaw0_rad: float, events: list[Event]
+    ) -> tuple[HybridState, Trajectory] | None:
+        """Turn in place to the next heading of the scan, or None when it is used up.
+
+        The headings are the one toward the goal and that one +-``escape.yaw_scan_deg``
+        (the side of the goal line first); each one closer than 10 deg to the current
+        heading is skipped. The forward camera then sees beside the vehicle, and the
+        next step searches again from the last collision point in that view.
+        """
+        ecfg = self.cfg.escape
+        d_goal = state.goal.p_W - p0_W
+        g = math.atan2(float(d_goal[1]), float(d_goal[0]))
+        side = 1.0 if float(d_goal[1]) >= 0.0 else -1.0
+        x = math.radians(ecfg.yaw_scan_deg)
+        targets = (g, g + side * x, g - side * x)
+        k = state.scans
+        while k < len(targets) and abs(math.atan2(math.sin(targets[k] - yaw0_rad), math.cos(targets[k] - yaw0_rad))) < _SCAN_SKIP_RAD:
+            k += 1
+        if k >= len(targets):
+            return None
+        target = targets[k]
+        patch = turn_in_place(p0_W, t0_s, self.cfg.t_s_s, yaw0_rad, target, self.yaw_rate_rad_s, _SCAN_SETTLE_S)
+        events.append(YawScan(now, state.mode, yaw0_rad, float(patch.yaw_rad[-1])))
+        # the turn is the way on: the progress clock restarts at its end (at most three
+        # headings per place, reset by progress or a back-out)
+        state = replace(state, last_ok_s=now, tail=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
+        return state, patch
 
     def _recall(self, state: HybridState, now: float) -> tuple[tuple[float, NDArray[np.float64]], ...]:
         """The remembered dead-end escape points younger than ``escape.memory_s``."""
@@ -455,6 +561,7 @@ class HybridPlanner:
         out_of_view: bool = False,
         p0_W: NDArray[np.float64] | None = None,
         v_veh_W: NDArray[np.float64] | None = None,
+        yaw0_rad: float | None = None,
     ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
         """No admissible rollout.
 
@@ -468,24 +575,38 @@ class HybridPlanner:
         """
         tail = state.tail
         state = replace(state, tail=None)
-        if out_of_view and tail is not None and abs(float(tail.t_s[0]) - (t0_s + self.cfg.t_s_s)) < 0.5 * self.cfg.t_s_s:
+        if out_of_view and tail is not None and not self.yawing and abs(float(tail.t_s[0]) - (t0_s + self.cfg.t_s_s)) < 0.5 * self.cfg.t_s_s:
             events.append(TailQueued(now, state.mode, len(tail)))
             return self._stuck_check(replace(state, last_ok_s=now), now, tail, events)
         ecfg = self.cfg.escape
-        if (
-            ecfg.backout_m > 0.0
-            and p0_W is not None
+        resting = (
+            p0_W is not None
             and v_veh_W is not None
             and now - state.last_ok_s >= ecfg.backout_after_s
             and float(np.linalg.norm(v_veh_W)) <= self.cfg.stop_speed_m_s
-        ):
-            backed = self._backout(state, now, t0_s, p0_W, events)
+        )
+        # a turn only from a vehicle that has settled: one still creeping at the stop
+        # speed (the autopilot's velocity integrator winds up in flight) drifts on
+        # while it turns, toward the obstacle it stopped in front of
+        settled = resting and v_veh_W is not None and float(np.linalg.norm(v_veh_W)) <= _SCAN_REST_FRACTION * self.cfg.stop_speed_m_s
+        if settled and ecfg.yaw_scan_deg > 0.0 and p0_W is not None and yaw0_rad is not None:
+            scanned = self._scan(state, now, t0_s, p0_W, yaw0_rad, events)
+            if scanned is not None:
+                return self._stuck_check(scanned[0], now, scanned[1], events)
+        if resting and ecfg.backout_m > 0.0 and p0_W is not None:
+            backed = self._backout(state, now, t0_s, p0_W, events, yaw0_rad)
             if backed is not None:
                 return self._stuck_check(backed[0], now, backed[1], events)
         return self._stuck_check(state, now, None, events)
 
     def _backout(
-        self, state: HybridState, now: float, t0_s: float, p0_W: NDArray[np.float64], events: list[Event]
+        self,
+        state: HybridState,
+        now: float,
+        t0_s: float,
+        p0_W: NDArray[np.float64],
+        events: list[Event],
+        yaw0_rad: float | None = None,
     ) -> tuple[HybridState, Trajectory] | None:
         """Retrace up to ``escape.backout_m`` of the trail, from its point nearest ``p0_W``.
 
@@ -516,7 +637,7 @@ class HybridPlanner:
             self.cfg.t_s_s,
             min(self.cfg.escape.backout_speed_m_s, self.cfg.limits.v_max_m_s),
             self.cfg.limits.a_max_m_s2 / 2.0,
-            self.yaw_rad,
+            yaw0_rad if (self.yawing and yaw0_rad is not None) else self.yaw_rad,
         )
         memory = self._recall(state, now)
         if state.mode is Mode.ESCAPE:
@@ -533,6 +654,7 @@ class HybridPlanner:
             trail_W=new_trail,
             tail=None,
             backouts=state.backouts + 1,
+            scans=0,
             best_distance_m=float(np.linalg.norm(state.goal.p_W - path[-1])),
             last_progress_s=float(patch.t_s[-1]),
         )

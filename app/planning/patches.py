@@ -31,11 +31,22 @@ from numpy.typing import ArrayLike, NDArray
 from app.config import LimitsConfig, PlannerConfig, ShieldConfig
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.collision import CollisionChecker, CollisionState
+from app.perception.collision import CollisionChecker, CollisionState, shield_rotation_WS
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.trajectory import Trajectory
 
-__all__ = ["Rollout", "RolloutEngine", "RolloutCheck", "check_rollout", "check_rollouts", "near_field_depth_m", "horizon_steps", "retrace"]
+__all__ = [
+    "Rollout",
+    "RolloutEngine",
+    "RolloutCheck",
+    "check_rollout",
+    "check_rollouts",
+    "follow_yaw",
+    "near_field_depth_m",
+    "horizon_steps",
+    "retrace",
+    "turn_in_place",
+]
 
 
 def horizon_steps(duration_s: float, t_s_s: float) -> int:
@@ -71,18 +82,18 @@ class Rollout:
     def __len__(self) -> int:
         return len(self.t_s)
 
-    def patch(self, stop: int, yaw_rad: float) -> Trajectory:
-        """Samples ``1 .. stop`` (inclusive) as a Trajectory: sample 0 is already queued."""
-        if not 1 <= stop < len(self.t_s):
-            raise PlanningError(f"patch end {stop} outside the rollout (1..{len(self.t_s) - 1})")
-        s = np.s_[1 : stop + 1]
-        return Trajectory(
-            self.t_s[s].copy(),
-            self.p_W[s].copy(),
-            self.v_W[s].copy(),
-            self.a_W[s].copy(),
-            np.full(stop, float(yaw_rad)),
-        )
+    def patch(self, stop: int, yaw_rad: float | NDArray[np.float64], start: int = 1) -> Trajectory:
+        """Samples ``start .. stop`` (inclusive) as a Trajectory: sample 0 is already queued.
+
+        ``yaw_rad`` is one heading for every sample, or (N + 1,) headings of all the
+        rollout's samples (radians in F_W, e.g. from :func:`follow_yaw`).
+        """
+        if not 1 <= start <= stop < len(self.t_s):
+            raise PlanningError(f"patch {start}..{stop} outside the rollout (1..{len(self.t_s) - 1})")
+        s = np.s_[start : stop + 1]
+        yaw = np.asarray(yaw_rad, dtype=float)
+        yaw = np.full(stop - start + 1, float(yaw)) if yaw.ndim == 0 else yaw[s].copy()
+        return Trajectory(self.t_s[s].copy(), self.p_W[s].copy(), self.v_W[s].copy(), self.a_W[s].copy(), yaw)
 
 
 class RolloutEngine:
@@ -250,7 +261,8 @@ def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[
         Depth along the optical axis, metres.
     """
     R_WC, _ = camera.camera_pose_W(R_WB, np.zeros(3))
-    axis_W = R_WC[:, 2]
+    # tilt against the shield's normal (F_S, :func:`shield_rotation_WS`)
+    axis_W = shield_rotation_WS(shield, R_WB).T @ R_WC[:, 2]
     elevation = abs(math.asin(max(-1.0, min(1.0, float(axis_W[2])))))
     azimuth = abs(math.atan2(float(axis_W[1]), float(axis_W[0])))
     half_h = math.atan((camera.width_px / 2.0) / camera.fx_px)
@@ -320,18 +332,19 @@ def check_rollouts(checker: CollisionChecker, frame: DepthFrame, rollouts: list[
     p_all = np.concatenate([r.p_W for r in rollouts])
     states_all = checker.check(frame, p_all)
     near_field_m = near_field_depth_m(frame.camera, checker.shield, frame.R_WB)
-    p_shield = p_all.copy()
-    p_shield[:, 0] += checker.shield.psi_x_m
-    z_all = frame.camera.world_to_camera(p_shield, frame.R_WB, frame.p_WB_W)[:, 2]
     sh = checker.shield
-    off = p_all - frame.p_WB_W
+    R_WS = shield_rotation_WS(sh, frame.R_WB)
+    p_shield = p_all + sh.psi_x_m * R_WS[:, 0]
+    z_all = frame.camera.world_to_camera(p_shield, frame.R_WB, frame.p_WB_W)[:, 2]
+    # offsets sideways and vertically in the shield frame (F_W for the thesis's shield)
+    off = (p_all - frame.p_WB_W) @ R_WS
     # ... and that stay in front of the vehicle: within half a shield of where it was
     # at capture, or of the rollout's start (the queued end, checked with the patch
     # that ends there), sideways and vertically, so that a sideways move is never
     # flown blind (the autopilot lags the plan by tenths of a metre in a turn, which
     # would otherwise make every rollout from the queued end leave the view)
     p_start = np.concatenate([np.broadcast_to(r.p_W[0], r.p_W.shape) for r in rollouts])
-    off0 = p_all - p_start
+    off0 = (p_all - p_start) @ R_WS
     half_y, half_z = 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m
     ahead_all = ((np.abs(off[:, 1]) <= half_y) & (np.abs(off[:, 2]) <= half_z)) | (
         (np.abs(off0[:, 1]) <= half_y) & (np.abs(off0[:, 2]) <= half_z)
@@ -421,3 +434,90 @@ def retrace(
     p = P[:-1][keep][k] + u[k] * (s - s_cum[k])[:, None]
     return Trajectory(t0_s + t, p, u[k] * s_dot[:, None], u[k] * s_ddot[:, None], np.full(n, float(yaw_rad)))
 
+
+
+def _wrap(a: float) -> float:
+    """Angle in (-pi, pi]."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+def follow_yaw(v_W: ArrayLike, yaw0_rad: float, follow_speed_m_s: float, rate_max_rad_s: float, t_s_s: float) -> NDArray[np.float64]:
+    """Headings that turn toward the horizontal velocity, rate-limited.
+
+    Sample 0 has ``yaw0_rad``; each later sample turns from the previous one toward
+    ``atan2(v_y, v_x)`` of its own velocity by at most ``rate_max_rad_s * t_s_s``
+    (the short way round) when its horizontal speed exceeds ``follow_speed_m_s``,
+    and holds the previous heading otherwise (at rest, or braking to it).
+
+    Parameters
+    ----------
+    v_W : (N, 3) array_like
+        Velocities of the samples in F_W, m/s.
+    yaw0_rad : float
+        Heading of sample 0 (the queued end), radians in F_W.
+    follow_speed_m_s, rate_max_rad_s, t_s_s : float
+        Speed above which the heading follows (m/s), yaw rate limit (rad/s) and the
+        sample period (s).
+
+    Returns
+    -------
+    (N,) ndarray
+        Headings in F_W, radians, continuous (not wrapped) from ``yaw0_rad``.
+    """
+    v = np.asarray(v_W, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise PlanningError(f"v_W must have shape (N, 3), got {v.shape}")
+    if not (math.isfinite(yaw0_rad) and follow_speed_m_s > 0 and rate_max_rad_s > 0 and t_s_s > 0):
+        raise PlanningError("follow_yaw needs a finite yaw0 and follow speed, rate and T_s > 0")
+    step = rate_max_rad_s * t_s_s
+    v2_min = follow_speed_m_s * follow_speed_m_s
+    out = [0.0] * v.shape[0]
+    yaw = float(yaw0_rad)
+    vx, vy = v[:, 0].tolist(), v[:, 1].tolist()
+    for k in range(v.shape[0]):
+        if k and vx[k] * vx[k] + vy[k] * vy[k] > v2_min:
+            d = _wrap(math.atan2(vy[k], vx[k]) - yaw)
+            yaw += max(-step, min(step, d))
+        out[k] = yaw
+    return np.array(out)
+
+
+def turn_in_place(
+    p_W: ArrayLike, t0_s: float, t_s_s: float, yaw0_rad: float, yaw1_rad: float, rate_max_rad_s: float, settle_s: float
+) -> Trajectory:
+    """Hold ``p_W`` at rest and turn from ``yaw0_rad`` to ``yaw1_rad`` (the short way).
+
+    The body is a sphere for the collision model, so a turn at rest occupies no new
+    space: it only moves the camera's view.
+
+    Parameters
+    ----------
+    p_W : (3,) array_like
+        Position held, metres in F_W.
+    t0_s : float
+        Time of the start (not included), seconds.
+    t_s_s : float
+        Sample period, seconds.
+    yaw0_rad, yaw1_rad : float
+        Start and end heading, radians in F_W.
+    rate_max_rad_s : float
+        Turn rate, rad/s.
+    settle_s : float
+        Extra time held at the end heading, seconds.
+
+    Returns
+    -------
+    Trajectory
+        Samples at ``t0 + k T_s``, k >= 1, zero velocity and acceleration.
+    """
+    p = np.asarray(p_W, dtype=float)
+    if p.shape != (3,) or not np.isfinite(p).all():
+        raise PlanningError(f"p_W must be a finite 3-vector, got {p_W!r}")
+    if not (rate_max_rad_s > 0 and t_s_s > 0 and settle_s >= 0 and math.isfinite(t0_s)):
+        raise PlanningError("turn_in_place needs rate, T_s > 0, settle >= 0 and a finite t0")
+    d = _wrap(float(yaw1_rad) - float(yaw0_rad))
+    n_turn = int(math.ceil(abs(d) / (rate_max_rad_s * t_s_s) - 1e-9))
+    n = max(1, n_turn + horizon_steps(settle_s, t_s_s) if settle_s > 0 else n_turn)
+    k = np.arange(1, n + 1)
+    yaw = float(yaw0_rad) + d * np.minimum(k / max(n_turn, 1), 1.0)
+    return Trajectory(t0_s + t_s_s * k, np.tile(p, (n, 1)), np.zeros((n, 3)), np.zeros((n, 3)), yaw)

@@ -14,7 +14,7 @@ from depth_scenes import Box, Wall, render_depth
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from app.config import CameraConfig, ShieldConfig
+from app.config import CameraConfig, ShieldConfig, ShieldFacing
 from app.frames import rotation_zxy
 from app.perception import CollisionChecker, CollisionState, DepthFrame
 from app.perception.camera import CameraModel
@@ -65,10 +65,11 @@ def _scene(seed: int, cam: CameraModel, yaw_any: bool, corrupt: float, shield: S
     psi=st.tuples(st.floats(0.05, 0.6), st.floats(0.05, 0.6), st.floats(0.05, 0.6)),
     hole_fill=st.integers(0, 3),
     block=st.sampled_from([1, 2, 4, 8]),
+    facing=st.sampled_from(list(ShieldFacing)),
 )
-def test_fast_checker_equals_dense_reference(seed, hfov, mount_pitch, size, yaw_any, corrupt, psi, hole_fill, block) -> None:
+def test_fast_checker_equals_dense_reference(seed, hfov, mount_pitch, size, yaw_any, corrupt, psi, hole_fill, block, facing) -> None:
     cam = CameraModel.from_config(CameraConfig(width_px=size[0], height_px=size[1], hfov_deg=hfov, mount_pitch_deg=mount_pitch))
-    shield = ShieldConfig(psi_x_m=psi[0], psi_y_m=psi[1], psi_z_m=psi[2], hole_fill_px=hole_fill)
+    shield = ShieldConfig(psi_x_m=psi[0], psi_y_m=psi[1], psi_z_m=psi[2], hole_fill_px=hole_fill, facing=facing)
     frame, q = _scene(seed, cam, yaw_any, corrupt, shield, 24)
     fast = CollisionChecker(cam, shield, block_px=block).check(frame, q)
     ref = reference_check(frame, q, shield)
@@ -81,9 +82,9 @@ def test_fast_checker_equals_dense_reference(seed, hfov, mount_pitch, size, yaw_
 
 def test_fast_checker_equals_reference_on_thousands_of_seeded_points_of_every_state() -> None:
     cam = CameraModel.from_config(CameraConfig(width_px=96, height_px=54))
-    shield = ShieldConfig()
     counts = np.zeros(3, int)
     for seed in range(60):
+        shield = ShieldConfig(facing=list(ShieldFacing)[(seed // 4) % 2])  # both with any yaw
         frame, q = _scene(seed, cam, seed % 4 == 0, 0.02 * (seed % 3), shield, 40)
         fast = CollisionChecker(cam, shield).check(frame, q)
         ref = reference_check(frame, q, shield)

@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 from depth_scenes import Box, Wall, make_frame, render_depth
 
-from app.config import ShieldConfig
+from app.config import ShieldConfig, ShieldFacing
 from app.errors import DepthFrameError, PerceptionError
 from app.frames import rotation_zxy
 from app.perception import CollisionChecker, CollisionState, effective_depth, first_collision
 from app.perception.camera import CameraModel
+from app.perception.collision import shield_rotation_WS
 from app.perception.reference import reference_check, reference_check_point
 
 FREE, COLL, OOV = CollisionState.FREE, CollisionState.COLLISION, CollisionState.OUT_OF_VIEW
@@ -213,3 +214,36 @@ def test_large_roll_and_pitch_keep_the_check_exact(camera, shield) -> None:
     fast = CollisionChecker(camera, shield).check(frame, q)
     np.testing.assert_array_equal(fast, reference_check(frame, q, shield))
     assert {FREE, COLL} <= set(fast.tolist())
+
+
+# ---------------------------------------------------------------- shield facing the heading
+
+YAW_90 = rotation_zxy(0.0, 0.0, np.pi / 2)  # camera looking along world +y
+
+
+@pytest.mark.parametrize(("wall_y", "expected"), [(3.0, FREE), (2.3, FREE), (2.2, COLL), (1.0, COLL)])
+def test_a_heading_shield_faces_a_yawed_camera_and_is_blocked_by_a_wall_before_it(small_camera, wall_y, expected) -> None:
+    shield = ShieldConfig(facing=ShieldFacing.HEADING)
+    q = P0 + np.array([0.0, 2.0, 0.0])  # shield plane y = 2.25, |x| <= 0.35, |z - 1.5| <= 0.25
+    wall = Box((0.0, wall_y + 0.05, 1.5), (12.0, 0.1, 6.0))
+    frame = make_frame(small_camera, render_depth(small_camera, YAW_90, P0, [wall]), R_WB=YAW_90)
+    assert both(frame, q, shield) == expected
+
+
+def test_the_heading_shield_is_the_thesis_shield_at_zero_yaw(small_camera) -> None:
+    rng = np.random.default_rng(3)
+    objs = [Box((rng.uniform(1.5, 6), rng.uniform(-1.5, 1.5), 1.5), (0.4, 0.4, 3.0)) for _ in range(6)] + [Wall(7.0)]
+    frame = make_frame(small_camera, render_depth(small_camera, np.eye(3), P0, objs))
+    q = P0 + np.column_stack([rng.uniform(0.5, 7.5, 200), rng.uniform(-2, 2, 200), rng.uniform(-0.5, 0.5, 200)])
+    world_x = CollisionChecker(small_camera, ShieldConfig()).check(frame, q)
+    heading = CollisionChecker(small_camera, ShieldConfig(facing=ShieldFacing.HEADING)).check(frame, q)
+    np.testing.assert_array_equal(world_x, heading)
+    assert set(np.unique(world_x)) == {FREE, COLL, OOV}
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, -2.0, np.pi / 2])
+def test_shield_rotation_is_identity_for_world_x_and_the_capture_yaw_for_heading(yaw) -> None:
+    R_WB = rotation_zxy(0.2, -0.1, yaw)
+    np.testing.assert_array_equal(shield_rotation_WS(ShieldConfig(), R_WB), np.eye(3))
+    R_WS = shield_rotation_WS(ShieldConfig(facing=ShieldFacing.HEADING), R_WB)
+    np.testing.assert_allclose(R_WS, rotation_zxy(0.0, 0.0, yaw), atol=1e-12)

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from app.config import CameraConfig, EscapeConfig, PlannerConfig, ShieldConfig
+from app.config import CameraConfig, EscapeConfig, PlannerConfig, ShieldConfig, ShieldFacing
 from app.perception.camera import CameraModel, DepthFrame
-from app.planning.hybrid import BackedOut, HybridPlanner
+from app.planning.hybrid import BackedOut, HybridPlanner, YawScan
 from app.planning.lqr import LawMode
 from app.planning.protocol import (
     CollisionPredicted,
@@ -314,3 +316,47 @@ def test_the_thesis_preset_never_backs_out() -> None:
         st, patch, events = pl.step(st, _vs(t, p_end), wall, None)
         assert patch is None and not any(isinstance(e, BackedOut) for e in events)
     assert st.outcome is Outcome.STUCK
+
+
+# ---------------------------------------------------------------- heading as part of the plan
+
+YAWING = PlannerConfig(escape=EscapeConfig(yaw_follow_speed_m_s=0.3, yaw_rate_max_deg_s=90.0, yaw_scan_deg=75.0))
+
+
+def test_a_yawing_planner_checks_with_the_shield_facing_the_camera() -> None:
+    assert _planner().checker.shield.facing is ShieldFacing.WORLD_X
+    assert _planner(YAWING).checker.shield.facing is ShieldFacing.HEADING
+
+
+def test_patch_headings_turn_toward_the_velocity_from_the_queued_heading() -> None:
+    pl = _planner(YAWING)
+    st = pl.initial_state(_vs(0.0), GOAL)
+    qe = TrajectorySample(1.2, np.array([0.3, 0.0, 1.5]), np.array([1.0, 0.0, 0.0]), np.zeros(3), 0.5)
+    _, patch, _ = pl.step(st, _vs(1.0), _render((0, 0, 1.5)), qe)
+    assert patch is not None
+    step = np.radians(90.0) * CFG.t_s_s
+    np.testing.assert_allclose(np.diff(np.concatenate([[0.5], patch.yaw_rad[:10]])), -step)
+    assert patch.yaw_rad[-1] == pytest.approx(0.0, abs=0.05)  # facing the way it flies
+    # a fixed-heading planner keeps its heading
+    _, fixed, _ = _planner().step(st, _vs(1.0), _render((0, 0, 1.5)), qe)
+    np.testing.assert_array_equal(fixed.yaw_rad, 0.0)
+
+
+def test_blocked_at_rest_a_yawing_planner_turns_in_place_before_backing_out() -> None:
+    pl = _planner(YAWING)
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st, patch, _ = pl.step(st, _vs(0.0), _render((0, 0, 1.5)), None)
+    p_end = patch.p_W[-1]
+    wall = _render(p_end, wall_x=p_end[0] + 0.9)
+    t = 1.5 * CFG.escape.backout_after_s
+    st, patch, events = pl.step(st, _vs(t, p_end), wall, None)
+    scans = [e for e in events if isinstance(e, YawScan)]
+    assert len(scans) == 1 and not any(isinstance(e, BackedOut) for e in events)
+    # the goal heading (0) is the current one: the first turn is to +75 deg, in place
+    assert scans[0].yaw_to_rad == pytest.approx(np.radians(75.0))
+    np.testing.assert_allclose(patch.p_W, np.tile(p_end, (len(patch), 1)))
+    assert not patch.v_W.any() and patch.yaw_rad[-1] == pytest.approx(np.radians(75.0))
+    assert st.scans == 2 and st.outcome is Outcome.RUNNING
+    # still moving faster than a quarter of the stop speed: no turn yet
+    st2, patch2, events2 = pl.step(replace(st, last_ok_s=0.0), _vs(t + 2.0, p_end, (0.1, 0, 0)), wall, None)
+    assert not any(isinstance(e, YawScan) for e in events2)

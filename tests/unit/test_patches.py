@@ -167,3 +167,34 @@ def test_retrace_refuses_a_path_without_length() -> None:
 
     with pytest.raises(PlanningError):
         retrace([[1.0, 0.0, 1.5], [1.0, 0.0, 1.5]], 0.0, 0.02, 0.6, 1.0, 0.0)
+
+
+# ---------------------------------------------------------------- heading
+
+
+def test_follow_yaw_turns_toward_the_velocity_at_the_rate_limit_and_holds_at_rest() -> None:
+    from app.planning.patches import follow_yaw
+
+    v = np.zeros((80, 3))
+    v[1:60, 1] = 1.0  # moving along +y (heading pi/2) ...
+    # ... then at rest: the heading holds
+    yaw = follow_yaw(v, 0.0, 0.3, np.radians(90.0), 0.02)
+    step = np.radians(90.0) * 0.02
+    assert yaw[0] == 0.0
+    assert np.all(np.abs(np.diff(yaw)) <= step + 1e-12)
+    np.testing.assert_allclose(yaw[1:26], step * np.arange(1, 26))  # turning, rate-limited
+    assert yaw[50] == pytest.approx(np.pi / 2)  # 90 deg at 90 deg/s: 50 steps of 20 ms
+    np.testing.assert_allclose(yaw[50:], np.pi / 2)
+
+
+def test_turn_in_place_holds_the_position_at_rest_and_ends_at_the_target_heading() -> None:
+    from app.planning.patches import turn_in_place
+
+    p = np.array([1.0, 2.0, 1.5])
+    tr = turn_in_place(p, 3.0, 0.02, np.radians(170.0), np.radians(-170.0), np.radians(90.0), 0.3)
+    np.testing.assert_allclose(tr.p_W, np.tile(p, (len(tr), 1)))
+    assert not tr.v_W.any() and not tr.a_W.any()
+    assert tr.t_s[0] == pytest.approx(3.02)
+    assert tr.yaw_rad[-1] == pytest.approx(np.radians(190.0))  # the short way, through 180 deg
+    assert np.all(np.abs(np.diff(tr.yaw_rad)) <= np.radians(90.0) * 0.02 + 1e-12)
+    assert tr.t_s[-1] - tr.t_s[0] >= 20.0 / 90.0 + 0.3 - 0.05
