@@ -1,26 +1,43 @@
 """Artificial-potential-field baseline (thesis section 5.5) behind the planner protocol.
 
-The potential is the classic attractive + repulsive pair (Khatib 1986)::
+The potential is the standard attractive + repulsive pair (Khatib 1986; Latombe 1991,
+with the conic attraction of Choset et al., *Principles of Robot Motion*, 4.1)::
 
-    U_att(p) = zeta / 2 |p - p_g|^2
-    U_rep(p) = sum_i eta / 2 (1 / rho_i - 1 / rho_0)^2   for rho_i = |p - o_i| < rho_0
+    U_att(p) = zeta / 2 |p - p_g|^2                          for |p - p_g| <= d*
+             = d* zeta |p - p_g| - zeta / 2 d*^2             beyond
+    U_rep(p) = sum_i eta / 2 (1 / rho_i - 1 / rho_0)^2       for rho_i = |p - o_i| < rho_0
 
 and its force ``F = -grad U`` is::
 
-    F = zeta (p_g - p) + sum_i eta (1 / rho_i - 1 / rho_0) / rho_i^2 (p - o_i) / rho_i
+    F_att = zeta (p_g - p)                 (|p - p_g| <= d*)
+          = d* zeta (p_g - p) / |p_g - p|  (beyond: bounded, so a far goal does not
+                                            drown the repulsion, as the quadratic
+                                            form, 20 times stronger at 20 m, does)
+    F_rep = sum_i eta (1 / rho_i - 1 / rho_0) / rho_i^2 (p - o_i) / rho_i
 
-The obstacle points o_i come from the depth image: it is cut into a grid of cells and
-each cell contributes the point of its nearest valid return (so a big obstacle, which
-fills many cells, pushes harder than a thin one). Waypoints are produced at
-``waypoint_rate_hz`` (2 Hz as in the thesis) by one gradient-descent step from the
-planned position, ``w = p + clip(F, step_m)`` (F in metres for a unit step gain, so
-near the goal the step is exactly ``zeta (p_g - p)``).
+The obstacle points o_i come from the depth image, in F_W: it is cut into columns and
+each column gives the horizontally nearest return within a band of altitude about
+the vehicle (a laser scan at the flight level; the ground and what is above or below
+the shield do not push). The repulsion acts in the horizontal plane: the obstacles of
+the fields flown are vertical, and altitude is the attraction's.
+
+Waypoints are produced at ``waypoint_rate_hz`` (2 Hz as in the thesis): ``step_m``
+ahead of the planned position along the force direction (far enough to be in the
+camera's view beyond the near field of :func:`app.planning.patches.near_field_depth_m`),
+not beyond the goal plane, and never farther than the aim point. The vehicle does not
+yaw, so a direction the forward camera cannot check is turned back, on its own side,
+until the waypoint is within ``max_heading_deg`` of the camera axis as seen from the
+vehicle at capture (from rest, a rollout more than about 23 deg off the axis leaves
+the view beside the near field). That includes a force pointing back from an obstacle
+ahead, APF's local minimum: whether the turned way is free is the collision check's
+to say.
 
 Each waypoint is flown like a position setpoint: the ESCAPE-law LQR (the stiff one,
 whose position gain is close to PX4's ``MPC_XY_P``) is rolled toward it for one
 waypoint period plus ``T_safety``, with the limits, collision-checked like the
-hybrid planner's patches, and the first waypoint period is kept. APF has local
-minima (a wall straight across the path): the stuck detector reports them.
+hybrid planner's patches (:func:`app.planning.patches.check_rollout`, with its
+near-field rule), and the first waypoint period is kept. APF has local minima
+(a wall straight across the path, a pocket): the stuck detector reports them.
 """
 
 from __future__ import annotations
@@ -54,47 +71,61 @@ from app.state import VehicleState
 
 __all__ = ["ApfState", "ApfPlanner", "obstacle_points_W", "apf_force"]
 
-# the depth image is cut into this many cells across (rows follow the aspect ratio);
-# 32 x 18 at 16:9 keeps the force cheap and still resolves a 0.2 m pole at 3 m
-_CELLS_ACROSS = 32
+# the depth image is cut into this many columns (2.8 deg each over a 90 deg field of
+# view): a 0.2 m pole at 2.5 m still spans two, and the scan stays cheap
+_COLUMNS = 32
+_ROW_STRIDE = 2
 
 
-def obstacle_points_W(frame: DepthFrame, cells_across: int = _CELLS_ACROSS) -> NDArray[np.float64]:
-    """Nearest valid return of each image cell, as points in F_W.
+def obstacle_points_W(
+    frame: DepthFrame, z_W_m: float, band_m: float, columns: int = _COLUMNS
+) -> NDArray[np.float64]:
+    """A scan at the flight level: per image column, the nearest return within a band of altitude.
 
     Parameters
     ----------
     frame : DepthFrame
         Depth (optical z, metres) and the pose at capture.
-    cells_across : int
-        Cells along the image width; cells are square in pixels.
+    z_W_m : float
+        Altitude the band is centred on (the vehicle's), metres in F_W.
+    band_m : float
+        Half height of the band, metres: returns with ``|z - z_W_m| > band_m`` (the
+        ground, anything the shield passes over or under) are ignored.
+    columns : int
+        Number of image columns (each ``width // columns`` pixels wide).
 
     Returns
     -------
     (M, 3) ndarray
-        Obstacle points in F_W, metres; cells without a valid return (holes, nothing
-        within ``max_range_m``) give none.
+        For each column with a valid return in the band (within ``[min_range_m,
+        max_range_m]``), the one horizontally nearest the camera, metres in F_W.
+        M <= ``columns``.
     """
+    if not (math.isfinite(z_W_m) and band_m > 0):
+        raise PlanningError(f"z_W_m must be finite and band_m > 0, got {z_W_m!r}, {band_m!r}")
     cam = frame.camera
-    d = np.asarray(frame.depth_m, dtype=np.float32)
+    # every other row: a scan needs the columns, and the band spans many rows
+    d = np.asarray(frame.depth_m, dtype=np.float64)[::_ROW_STRIDE]
     h, w = d.shape
-    c = max(1, w // max(1, int(cells_across)))
-    hb, wb = h // c, w // c
-    if hb == 0 or wb == 0:
-        raise PlanningError(f"depth image {w}x{h} is smaller than one APF cell of {c} px")
+    c = w // max(1, int(columns))
+    if c == 0:
+        raise PlanningError(f"depth image {w} px wide is narrower than {columns} APF columns")
+    nb = w // c
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(d) & (d >= cam.min_range_m) & (d <= cam.max_range_m)
-    work = np.where(valid, d, np.inf)[: hb * c, : wb * c].reshape(hb, c, wb, c)
-    flat = work.transpose(0, 2, 1, 3).reshape(hb, wb, c * c)
-    k = np.argmin(flat, axis=2)
-    z = np.take_along_axis(flat, k[..., None], axis=2)[..., 0]
-    ii = (np.arange(hb)[:, None] * c + k // c).astype(float)
-    jj = (np.arange(wb)[None, :] * c + k % c).astype(float)
-    ok = np.isfinite(z)
-    z, ii, jj = z[ok].astype(float), ii[ok], jj[ok]
-    p_C = np.stack([(jj - cam.cx_px) / cam.fx_px * z, (ii - cam.cy_px) / cam.fy_px * z, z], axis=1)
+    d = np.where(valid, d, 0.0)
     R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
-    return p_C @ R_WC.T + p_WC_W
+    rays_C = cam.pixel_rays()[::_ROW_STRIDE]  # (h, W, 3), optical z = 1: the point is D ray
+    # world offsets from the camera, one component at a time (cheaper than the full product)
+    dx, dy, dz = (d * (rays_C @ R_WC[i]) for i in range(3))
+    ok = valid & (np.abs(p_WC_W[2] + dz - z_W_m) <= band_m)
+    r2 = np.where(ok, dx * dx + dy * dy, np.inf)
+    # nearest per column: pixels of a column block side by side, then one argmin
+    blocks = r2[:, : nb * c].reshape(h, nb, c).transpose(1, 0, 2).reshape(nb, h * c)
+    k = np.argmin(blocks, axis=1)
+    hit = np.isfinite(blocks[np.arange(nb), k])
+    rows, cols = (k // c)[hit], (np.arange(nb) * c + k % c)[hit]
+    return p_WC_W + np.stack([dx[rows, cols], dy[rows, cols], dz[rows, cols]], axis=1)
 
 
 def apf_force(
@@ -104,6 +135,7 @@ def apf_force(
     zeta: float,
     eta: float,
     rho_0_m: float,
+    d_star_m: float = math.inf,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Attractive and repulsive forces ``-grad U`` at ``p_W``.
 
@@ -119,12 +151,17 @@ def apf_force(
         Attractive and repulsive gains.
     rho_0_m : float
         Influence distance of the repulsion, metres.
+    d_star_m : float
+        Distance to the goal beyond which the attraction is conic (constant magnitude
+        ``zeta d_star``); ``inf`` keeps it quadratic everywhere.
 
     Returns
     -------
     F_att, F_rep : (3,) ndarray
     """
-    F_att = zeta * (goal_W - p_W)
+    to_goal = goal_W - p_W
+    dist = float(np.linalg.norm(to_goal))
+    F_att = zeta * to_goal if dist <= d_star_m else (zeta * d_star_m / dist) * to_goal
     diff = p_W[None, :] - obstacles_W
     rho = np.linalg.norm(diff, axis=1)
     near = (rho < rho_0_m) & (rho > 1e-6)
@@ -167,7 +204,7 @@ class ApfPlanner:
     Parameters
     ----------
     cfg : PlannerConfig
-        ``cfg.apf`` gives zeta, eta, rho_0, the rate and the step.
+        ``cfg.apf`` gives zeta, eta, rho_0, d*, the rate, the step and the heading limit.
     camera : CameraModel
     shield : ShieldConfig
     yaw_rad : float
@@ -185,6 +222,8 @@ class ApfPlanner:
         self.yaw_rad = float(yaw_rad)
         self.n_waypoint = horizon_steps(1.0 / cfg.apf.waypoint_rate_hz, cfg.t_s_s)
         self.n_total = self.n_waypoint + self.engine.n_safety
+        # scan band: what the shield (half height psi_z) could hit, with as much again
+        self.band_m = 2.0 * shield.psi_z_m
 
     def at_goal(self, goal: Goal, p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> bool:
         """On the goal plane x = x_g at about zero velocity (as the hybrid's DONE guard)."""
@@ -193,15 +232,71 @@ class ApfPlanner:
             and np.linalg.norm(v_W) <= self.cfg.stop_speed_m_s
         )
 
-    def waypoint(self, p_W: NDArray[np.float64], goal: Goal, frame: DepthFrame) -> NDArray[np.float64]:
-        """The next waypoint from ``p_W`` (3,): one clipped gradient step, metres."""
+    def force(self, p_W: NDArray[np.float64], goal: Goal, frame: DepthFrame) -> NDArray[np.float64]:
+        """APF force at ``p_W`` (3,) from the flight-level scan of ``frame``, F_W.
+
+        The scan points are put at the altitude of ``p_W``, so the repulsion is
+        horizontal (see the module docstring).
+        """
         a = self.cfg.apf
-        obstacles = obstacle_points_W(frame)
-        F_att, F_rep = apf_force(p_W, goal.p_W, obstacles, a.zeta, a.eta, a.rho_0_m)
-        F = F_att + F_rep
-        n = float(np.linalg.norm(F))
-        step = F if n <= a.step_m else F * (a.step_m / n)
-        return p_W + step
+        obstacles = obstacle_points_W(frame, float(p_W[2]), self.band_m)
+        obstacles[:, 2] = p_W[2]
+        F_att, F_rep = apf_force(p_W, goal.p_W, obstacles, a.zeta, a.eta, a.rho_0_m, a.d_star_m)
+        return F_att + F_rep
+
+    def waypoint(self, p_W: NDArray[np.float64], goal: Goal, frame: DepthFrame) -> NDArray[np.float64]:
+        """The next waypoint from ``p_W`` (3,), metres in F_W.
+
+        ``step_m`` ahead along the force's horizontal direction (its vertical part is
+        the force's), turned back if needed so that the waypoint is within
+        ``max_heading_deg`` of the camera axis as seen from ``frame.p_WB_W`` (the
+        vehicle at capture); no farther than the aim point and not beyond the goal
+        plane.
+        """
+        a = self.cfg.apf
+        F = self.force(p_W, goal, frame)
+        rel = math.remainder(math.atan2(float(F[1]), float(F[0])) - self.yaw_rad, math.tau)
+        side = 1.0 if rel >= 0.0 else -1.0
+        edge = self._edge_heading_rad(p_W, frame.p_WB_W, side)
+        heading = self.yaw_rad + side * min(abs(rel), edge)
+        n_F = float(np.linalg.norm(F))
+        # climb as the force says (only the attraction has a vertical part): a step
+        # straight at the cruise altitude from a little above it would take the
+        # shield out of the narrow vertical view just beyond the near field
+        s_z = float(F[2]) / n_F if n_F > 0.0 else 0.0
+        c_h = math.sqrt(max(0.0, 1.0 - s_z * s_z))
+        u = np.array([c_h * math.cos(heading), c_h * math.sin(heading), s_z])
+        length = min(a.step_m, float(np.linalg.norm(goal.p_W - p_W)))
+        room_m = goal.x_m - float(p_W[0])
+        if room_m <= 0.0:
+            # past the goal plane: back onto it, where the goal test waits
+            return np.array([goal.x_m, p_W[1], p_W[2]])
+        if u[0] * length > room_m:
+            length = room_m / u[0]
+        return p_W + length * u
+
+    def _edge_heading_rad(self, p_W: NDArray[np.float64], p_cam_W: NDArray[np.float64], side: float) -> float:
+        """Largest heading off the camera axis, on ``side`` (+1 left, -1 right), of a step from ``p_W``.
+
+        The waypoint ``step_m`` from ``p_W`` (3,) must lie within ``max_heading_deg``
+        of the camera axis as seen from ``p_cam_W`` (3,), the vehicle when the frame
+        was captured: from rest that is ``max_heading_deg`` itself, from a queued end
+        ahead of the vehicle the step may turn more. Radians, in [0, pi/2).
+        """
+        lim = math.radians(self.cfg.apf.max_heading_deg)
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        dx, dy = float(p_W[0] - p_cam_W[0]), float(p_W[1] - p_cam_W[1])
+        # the start in camera-axis coordinates, mirrored so that ``side`` is +y
+        ox, oy = c * dx + s * dy, side * (-s * dx + c * dy)
+        ex, ey = math.cos(lim), math.sin(lim)
+        # where the edge ray t (ex, ey) from the vehicle meets the circle of step_m about the start
+        eo = ex * ox + ey * oy
+        disc = eo * eo - (ox * ox + oy * oy) + self.cfg.apf.step_m**2
+        if disc < 0.0:
+            return lim
+        t = eo + math.sqrt(disc)
+        h = math.atan2(t * ey - oy, t * ex - ox)
+        return float(min(max(h, 0.0), 0.5 * math.pi - 1e-3))
 
     def initial_state(self, vehicle_state: VehicleState, goal: Goal) -> ApfState:
         now = float(vehicle_state.stamp_s)
