@@ -85,6 +85,17 @@ _MAX_MSG_BYTES = 4096 * 4096 * 4 + 65536
 _TCP_URL = re.compile(r"^tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:]+\]|\*):(?P<port>\d{1,5})$")
 
 
+async def _cancel(task: asyncio.Task[None] | None) -> None:
+    """Cancel a background task and wait until it has ended."""
+    if task is None:
+        return
+    task.cancel()
+    try:
+        await task
+    except asyncio.CancelledError:
+        pass
+
+
 @dataclass
 class DepthSourceStats:
     """Counters of a depth source (all messages, since start)."""
@@ -265,13 +276,8 @@ class ZmqDepthSource:
         return await self._core.next_frame(timeout_s)
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
-            self._task = None
+        await _cancel(self._task)
+        self._task = None
         if self._sock is not None:
             self._sock.close(0)
             self._sock = None
@@ -486,13 +492,8 @@ class ReplayDepthSource:
             await asyncio.shield(self._task)
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
-            self._task = None
+        await _cancel(self._task)
+        self._task = None
         if self._fh is not None:
             self._fh.close()
             self._fh = None

@@ -201,6 +201,7 @@ class Supervisor:
         self._phase = "preflight"
         self._last_logged_telemetry_s = -math.inf
         self._last_logged_seq: int | None = None
+        self._t_first_s: float | None = None
         # operator control (app/runtime/operator.py drives the operator_* methods)
         self.wait_arm = bool(wait_arm)
         self.abort_policy = AbortPolicy(abort_policy or mission_cfg.operator.abort_policy)
@@ -403,7 +404,7 @@ class Supervisor:
             )
 
     def _t_first(self, obs: Observation) -> float:
-        if not hasattr(self, "_t_first_s"):
+        if self._t_first_s is None:
             self._t_first_s = obs.t_s
         return self._t_first_s
 
