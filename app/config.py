@@ -194,6 +194,9 @@ class LimitsConfig(_Model):
     v_max_m_s: PosFloat = 1.5
     a_max_m_s2: PosFloat = 2.0
     v_z_max_m_s: PosFloat = 1.0
+    # slew limit of the commanded acceleration inside the rollouts (None: none), so a
+    # patch asks no faster change of tilt than the autopilot can fly
+    j_max_m_s3: PosFloat | None = 4.0
 
 
 class EscapeConfig(_Model):
@@ -534,6 +537,9 @@ class ObstacleFieldMission(_MissionBase):
     goal_x_m: FiniteFloat = 20.0
     goal_y_m: FiniteFloat = 0.0
     cruise_altitude_m: PosFloat = 1.5
+    # send each checked patch with the acceleration feed-forward that makes PX4's
+    # closed loop fly it (app.planning.loop.feedforward), not half a second behind it
+    lag_compensation: bool = True
 
     @model_validator(mode="after")
     def _goal(self) -> "ObstacleFieldMission":

@@ -334,10 +334,12 @@ class ApfPlanner:
 
         if queue_end is not None and queue_end.t_s >= now - self.cfg.t_s_s:
             t0, p0, v0 = float(queue_end.t_s), np.asarray(queue_end.p_W, float), np.asarray(queue_end.v_W, float)
+            a0: NDArray[np.float64] | None = np.asarray(queue_end.a_W, float)
             if t0 - now > self.cfg.replan_lead_s:
                 return self._finish(replace(state, last_ok_s=now), now, None, events)
         else:
             t0, p0, v0 = now, p_veh, np.asarray(vehicle_state.v_W, dtype=float)
+            a0 = np.zeros(3)  # from the vehicle: start from level, at j_max
 
         if self.at_goal(state.goal, p0, v0):
             events.append(GoalReached(now, p0.copy()))
@@ -347,7 +349,7 @@ class ApfPlanner:
             return self._finish(state, now, None, events)
 
         w = self.waypoint(p0, state.goal, frame)
-        rollout = self.engine.rollout(LawMode.ESCAPE, t0, p0, v0, w, self.n_total)
+        rollout = self.engine.rollout(LawMode.ESCAPE, t0, p0, v0, w, self.n_total, a0_W=a0)
         verdict = check_rollout(self.checker, frame, rollout)
         state = replace(state, waypoint_W=w)
         if verdict.state is CollisionState.OUT_OF_VIEW:

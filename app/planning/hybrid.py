@@ -340,6 +340,7 @@ class HybridPlanner:
             t0 = float(queue_end.t_s)
             p0 = _finite3("queue_end.p_W", queue_end.p_W)
             v0 = _finite3("queue_end.v_W", queue_end.v_W)
+            a0: NDArray[np.float64] | None = _finite3("queue_end.a_W", queue_end.a_W)
             yaw0 = float(queue_end.yaw_rad)
             if t0 - now > self.cfg.replan_lead_s:
                 state = replace(state, last_ok_s=now)
@@ -348,6 +349,7 @@ class HybridPlanner:
             t0 = now
             p0 = p_veh
             v0 = _finite3("vehicle_state.v_W", vehicle_state.v_W)
+            a0 = np.zeros(3)  # from the vehicle: start the tilt from level, at j_max
             yaw0 = float(vehicle_state.yaw_rad)
         if not self.yawing or not math.isfinite(yaw0):
             yaw0 = self.yaw_rad
@@ -376,7 +378,7 @@ class HybridPlanner:
         if state.mode is Mode.ESCAPE and self.cfg.escape.exit_when_goal_free:
             plans.append((Mode.GOAL, state.goal.p_W))
         plans.append((state.mode, state.reference_W))
-        rollouts = [self.engine.rollout(_LAW[m], t0, p0, v0, ref) for m, ref in plans]
+        rollouts = [self.engine.rollout(_LAW[m], t0, p0, v0, ref, a0_W=a0) for m, ref in plans]
         verdicts = check_rollouts(self.checker, frame, rollouts)
         free = [i for i, v in enumerate(verdicts) if v.state is CollisionState.FREE]
         if free:
@@ -395,7 +397,7 @@ class HybridPlanner:
             if hit is None and state.scans > 0 and state.last_collision_W is not None and self._at_rest(v0, v_veh):
                 # a yaw scan turned the camera: search again from the last collision
                 # point, in the new view (the rollout must be checked FREE in it)
-                found = self._escape(frame, state.last_collision_W, t0, p0, v0, state)
+                found = self._escape(frame, state.last_collision_W, t0, p0, v0, state, a0)
                 if found is not None and found[1] is None:
                     found = None
             if hit is None and found is None:
@@ -412,7 +414,7 @@ class HybridPlanner:
                     # the way to this escape point is blocked: remember it as a dead end
                     memory = memory + ((now, state.reference_W.copy()),)
                 state = replace(state, memory=memory, last_collision_W=q_c.copy())
-                found = self._escape(frame, q_c, t0, p0, v0, state)
+                found = self._escape(frame, q_c, t0, p0, v0, state, a0)
             if found is None or (found[1] is None and state.mode is Mode.ESCAPE):
                 # no way out found now; in ESCAPE keep the escape point already held
                 reason = DiscardReason.NO_ESCAPE if found is None else DiscardReason.COLLISION
@@ -501,6 +503,7 @@ class HybridPlanner:
         p0_W: NDArray[np.float64],
         v0_W: NDArray[np.float64],
         state: HybridState,
+        a0_W: NDArray[np.float64] | None = None,
     ) -> tuple[EscapeResult, Rollout | None] | None:
         """The escape point (section 3.3) and, when one is admissible, its rollout.
 
@@ -533,7 +536,7 @@ class HybridPlanner:
 
         tries = free[: ecfg.max_rollouts]
         for batch in (tries[:1], tries[1:]):
-            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k]) for k in batch]
+            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k], a0_W=a0_W) for k in batch]
             for k, rollout, verdict in zip(batch, rollouts, check_rollouts(self.checker, frame, rollouts)):
                 if verdict.state is CollisionState.FREE:
                     return result(int(k)), rollout

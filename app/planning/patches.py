@@ -11,7 +11,11 @@ Alone, the LQR commands huge accelerations toward a far goal (tens of m/s^2 for 
 goal 20 m away), so the configured limits act inside the rollout: the commanded
 acceleration is clipped to ``|a| <= a_max`` and the velocity to a horizontal speed
 ``<= v_max`` and ``|v_z| <= v_z_max`` (the velocity change of a step is the clipped
-one, so the acceleration limit still holds). Every sample keeps time, position,
+one, so the acceleration limit still holds). With a jerk limit ``j_max`` the command
+also changes by at most ``j_max T`` a step, from the queued end's acceleration on,
+and its horizontal part along the velocity tapers to zero as the speed nears
+``v_max``: PX4 tilts the vehicle at a finite rate, and a plan that asks a step of
+tilt is flown late, off the path that was checked. Every sample keeps time, position,
 velocity and the acceleration applied from it, consistent with the ZOH update
 ``p' = p + v T + a T^2 / 2``, ``v' = v + a T``: the streamer sends all three.
 
@@ -133,6 +137,7 @@ class RolloutEngine:
         v0_W: ArrayLike,
         reference_W: ArrayLike,
         n_steps: int | None = None,
+        a0_W: ArrayLike | None = None,
     ) -> Rollout:
         """Roll the saturated closed loop of ``mode`` forward from (p0, v0).
 
@@ -147,6 +152,10 @@ class RolloutEngine:
             Position to converge to (at zero velocity), metres.
         n_steps : int, optional
             Steps to roll; default ``T_h + T_safety`` in steps.
+        a0_W : (3,) array_like, optional
+            The acceleration the start state was reached with (the queued end's),
+            m/s^2: with a jerk limit, the first command changes from it by at most
+            ``j_max T``. None: the first command is free (no acceleration known).
 
         Returns
         -------
@@ -166,6 +175,15 @@ class RolloutEngine:
             raise PlanningError(f"n_steps must be >= 1, got {n}")
         (kpx, kpy, kpz), (kvx, kvy, kvz) = self._gains[mode]
         T = self.t_s_s
+        j_max = self.limits.j_max_m_s3
+        da_max = math.inf if j_max is None else j_max * T
+        if a0_W is None:
+            pax = pay = paz = math.nan
+        else:
+            a0 = np.asarray(a0_W, dtype=float)
+            if a0.shape != (3,) or not np.all(np.isfinite(a0)):
+                raise PlanningError(f"a0_W must be a finite 3-vector, got {a0!r}")
+            pax, pay, paz = float(a0[0]), float(a0[1]), float(a0[2])
         half_T2 = 0.5 * T * T
         a_max = self.limits.a_max_m_s2
         a_max2 = a_max * a_max
@@ -193,6 +211,25 @@ class RolloutEngine:
                 ax *= s
                 ay *= s
                 az *= s
+            if j_max is not None:
+                # approach the speed limit with the horizontal acceleration along the
+                # velocity tapering at j_max / 2 (a_par <= sqrt(j_max (v_max - |v|))),
+                # so reaching v_max is no step of the acceleration either
+                h = sqrt(vx * vx + vy * vy)
+                if h > 1e-9:
+                    a_par = (ax * vx + ay * vy) / h
+                    room = v_max - h
+                    cap = sqrt(j_max * room) if room > 0.0 else 0.0  # half j_max: slack for the slew
+                    if a_par > cap:
+                        cut = (a_par - cap) / h
+                        ax -= cut * vx
+                        ay -= cut * vy
+            if pax == pax:  # a previous command is known: slew at j_max
+                dx, dy, dz = ax - pax, ay - pay, az - paz
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 > da_max * da_max:
+                    s = da_max / sqrt(d2)
+                    ax, ay, az = pax + dx * s, pay + dy * s, paz + dz * s
             nvx = vx + ax * T
             nvy = vy + ay * T
             nvz = vz + az * T
@@ -217,6 +254,7 @@ class RolloutEngine:
                 nvx, nvy, nvz = vx + dx, vy + dy, vz + dz
             i = 3 * k
             A[i], A[i + 1], A[i + 2] = ax, ay, az
+            pax, pay, paz = ax, ay, az
             if k == n:
                 break
             # exact ZOH step of the double integrator (eq. 4.4)

@@ -142,13 +142,13 @@ def test_predicted_collision_switches_to_escape_with_the_lyapunov_difference() -
     pl = _planner()
     st = pl.initial_state(_vs(0.0), GOAL)
     p0, v0 = np.array([0.5, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
-    frame = _render((0, 0, 1.5), boxes=[((2.6, 0.0, 1.5), (0.5, 1.0, 4.0))])
+    frame = _render((0, 0, 1.5), boxes=[((3.0, 0.0, 1.5), (0.5, 1.0, 4.0))])
     st2, patch, events = pl.step(st, _vs(1.0), frame, _qe(1.2, p0, v0))
     assert st2.mode is Mode.ESCAPE and st2.switches == 1
     hit = [e for e in events if isinstance(e, CollisionPredicted)]
     sw = [e for e in events if isinstance(e, ModeSwitch)]
     assert len(hit) == 1 and len(sw) == 1
-    assert hit[0].q_W[0] + ShieldConfig().psi_x_m >= 2.35 - 0.05  # where the shield meets the box
+    assert hit[0].q_W[0] + ShieldConfig().psi_x_m >= 2.75 - 0.05  # where the shield meets the box
     s = sw[0]
     assert (s.source, s.target) == (Mode.GOAL, Mode.ESCAPE)
     np.testing.assert_allclose(s.reference_W, st2.reference_W)
@@ -188,7 +188,7 @@ def test_escape_is_left_for_goal_when_the_goal_rollout_is_free(blocked: bool) ->
         s = switched[0]
         np.testing.assert_allclose(s.x_s, [0.5, 1.0, 0.0, 0.0, 1.5, 0.0])
         assert s.delta_v == pytest.approx(s.v_source - s.v_target)
-        r = pl.engine.rollout(LawMode.GOAL, 2.0, p, v, GOAL.p_W)
+        r = pl.engine.rollout(LawMode.GOAL, 2.0, p, v, GOAL.p_W, a0_W=np.zeros(3))
         np.testing.assert_allclose(patch.p_W, r.p_W[1 : len(patch) + 1])
     # the thesis's guard never fires away from the escape point
     st3, _, events = _planner(THESIS).step(_escape_state(_planner(THESIS), point), _vs(2.0, p), _render(p), _qe(2.0, p, v))

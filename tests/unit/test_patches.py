@@ -198,3 +198,34 @@ def test_turn_in_place_holds_the_position_at_rest_and_ends_at_the_target_heading
     assert tr.yaw_rad[-1] == pytest.approx(np.radians(190.0))  # the short way, through 180 deg
     assert np.all(np.abs(np.diff(tr.yaw_rad)) <= np.radians(90.0) * 0.02 + 1e-12)
     assert tr.t_s[-1] - tr.t_s[0] >= 20.0 / 90.0 + 0.3 - 0.05
+
+
+def test_the_commanded_acceleration_slews_at_the_jerk_limit_from_the_queued_one() -> None:
+    j_max = CFG.limits.j_max_m_s3
+    assert j_max is not None
+    T = CFG.t_s_s
+    a0 = np.array([0.0, 1.0, 0.0])  # the queued end was turning left
+    r = ENGINE.rollout(LawMode.ESCAPE, 0.0, (0, 0, 1.5), (1.0, 0.5, 0), (1.0, -3.0, 1.5), a0_W=a0)
+    steps = np.linalg.norm(np.diff(np.vstack([a0, r.a_W]), axis=0), axis=1)
+    assert np.hypot(r.v_W[:, 0], r.v_W[:, 1]).max() == pytest.approx(CFG.limits.v_max_m_s)  # it reaches v_max
+    # the slew holds up to the speed limit's projection, which turning at v_max adds a little to
+    assert np.all(steps[:60] <= j_max * T + 1e-9)
+    assert steps.max() <= 1.2 * j_max * T
+    # the LQR alone would jump to the acceleration limit at once
+    free = RolloutEngine(PlannerConfig(limits=LimitsConfig(j_max_m_s3=None)), design(CFG))
+    r_free = free.rollout(LawMode.ESCAPE, 0.0, (0, 0, 1.5), (1.0, 0.5, 0), (1.0, -3.0, 1.5), a0_W=a0)
+    assert np.linalg.norm(r_free.a_W[0] - a0) > 10 * j_max * T
+
+
+def test_without_a_queued_acceleration_the_first_command_is_free_then_slewed() -> None:
+    r = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5))
+    assert np.linalg.norm(r.a_W[0]) == pytest.approx(CFG.limits.a_max_m_s2)
+    r0 = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5), a0_W=np.zeros(3))
+    assert np.linalg.norm(r0.a_W[0]) == pytest.approx(CFG.limits.j_max_m_s3 * CFG.t_s_s)
+
+
+def test_a_queued_acceleration_must_be_finite() -> None:
+    from app.errors import PlanningError
+
+    with pytest.raises(PlanningError, match="a0_W"):
+        ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5), a0_W=(np.nan, 0, 0))
