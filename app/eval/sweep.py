@@ -404,7 +404,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         time_to_goal_s`` (None unless success), ``flight_time_s, path_length_m,
         mean_speed_m_s, min_clearance_m, collisions, mode_switches, plan_steps,
         plan_time_mean_ms, plan_time_p99_ms, plan_time_max_ms, frames,
-        frames_rendered, wall_time_s, realtime_factor, final_p_W, error``.
+        frames_rendered, wall_time_s, realtime_factor, final_p_W, tracking_rms_m,
+        tracking_max_m`` (true position against the setpoint sent), ``error``.
     """
     from app.planning import make_planner
     from app.planning.protocol import Goal
@@ -467,6 +468,8 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         wall_time_s=result.wall_time_s,
         realtime_factor=result.realtime_factor,
         final_p_W=list(result.final_p_W),
+        tracking_rms_m=result.tracking_rms_m if math.isfinite(result.tracking_rms_m) else None,
+        tracking_max_m=result.tracking_max_m if math.isfinite(result.tracking_max_m) else None,
         error=None,
     )
     return record

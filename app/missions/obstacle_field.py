@@ -7,6 +7,13 @@ the latest telemetry, depth frame and queue end and returns a checked patch that
 is queued as it is. When the planner reports SUCCESS (goal plane reached at rest)
 the vehicle hovers and lands; STUCK (thesis Fig. 5.13) hovers and lands too.
 
+Each patch is queued as checked, but sent with the acceleration feed-forward that
+makes PX4's position loop fly it (:func:`app.planning.loop.feedforward`, on the
+prior :class:`~app.planning.loop.LoopModel` of PX4's default gains): without it the
+flown path lags the checked one by about 0.4 s and cuts the inside of every turn,
+the tenths of a metre that decide a graze. The planner plans on from the queued
+end as planned (its acceleration, not the feed-forward's).
+
 The report carries the outcome, the time from the planner's start to the goal,
 the flown path length, the number of mode switches and the stability-check values
 ``V_1(x_s) - V_2(x_s)`` of every switch (eq. 4.13).
@@ -35,6 +42,8 @@ from app.missions.base import (
 )
 from app.perception.camera import CameraModel
 from app.planning import Goal, make_planner
+from app.planning.trajectory import Trajectory, TrajectorySample
+from app.planning.loop import LoopModel, feedforward
 from app.planning.protocol import CollisionPredicted, GoalReached, ModeSwitch, Outcome as PlannerOutcome, PatchDiscarded, Stuck
 
 __all__ = ["ObstacleField", "ObstacleFieldState"]
@@ -56,6 +65,7 @@ class ObstacleFieldState:
     discarded_patches: int = 0
     patches: int = 0
     stuck_reason: str | None = None
+    planned_end: TrajectorySample | None = None
 
 
 class ObstacleField(PhasedMission[ObstacleFieldState]):
@@ -69,6 +79,23 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
         self.planner = planner if planner is not None else make_planner(
             cfg.planner, CameraModel.from_config(cfg.vehicle.camera), cfg.vehicle.shield
         )
+        self.loop = LoopModel()
+
+    def _send(self, traj: Trajectory) -> Trajectory:
+        """What is queued for ``traj``: itself, with the feed-forward when compensating."""
+        if not self.cfg.lag_compensation:
+            return traj
+        return feedforward(traj, self.loop, self.cfg.planner.limits.j_max_m_s3)
+
+    @staticmethod
+    def _plan_from(st: ObstacleFieldState, queue_end: TrajectorySample | None) -> TrajectorySample | None:
+        """The queued end as planned: the last patch's own end sample when it is still the end."""
+        pe = st.planned_end
+        if queue_end is None or pe is None:
+            return queue_end
+        if abs(float(queue_end.t_s) - pe.t_s) < 1e-6 and np.allclose(queue_end.p_W, pe.p_W, atol=1e-9):
+            return pe
+        return queue_end
 
     def begin(self, obs: Observation) -> tuple[ObstacleFieldState, tuple[Command, ...]]:
         p_h = np.asarray(obs.vehicle.p_W, dtype=float)
@@ -76,7 +103,7 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
         dur = move_duration_s(float(np.linalg.norm(self.start_W - p_h)), lim.v_max_m_s, lim.a_max_m_s2)
         move = min_jerk_trajectory(obs.t_s + self.t_s_s, p_h, self.start_W, dur, self.t_s_s, obs.vehicle.yaw_rad, 0.0)
         st = ObstacleFieldState(to_start_end_s=float(move.t_s[-1]) + SETTLE_S)
-        return st, (Queue(move, replace=True), Event("obstacle_field", {"step": "to_start", "start_W": self.start_W.tolist()}))
+        return st, (Queue(self._send(move), replace=True), Event("obstacle_field", {"step": "to_start", "start_W": self.start_W.tolist()}))
 
     def run(
         self, st: ObstacleFieldState, obs: Observation
@@ -88,7 +115,7 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
             st = replace(st, planner_state=ps, planner_t0_s=obs.t_s)
             return st, (Event("obstacle_field", {"step": "planner", "planner": self.cfg.planner.kind.value}),), Phase.RUNNING, None
 
-        ps, patch, events = self.planner.step(st.planner_state, obs.vehicle, obs.frame, obs.queue_end)
+        ps, patch, events = self.planner.step(st.planner_state, obs.vehicle, obs.frame, self._plan_from(st, obs.queue_end))
         st = replace(st, planner_state=ps)
         cmds: list[Command] = []
         for ev in events:
@@ -121,8 +148,8 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
                 st = replace(st, stuck_reason=ev.reason.value)
                 cmds.append(Event("stuck", {"reason": ev.reason.value, "since_s": ev.since_s}))
         if patch is not None:
-            st = replace(st, patches=st.patches + 1)
-            cmds.append(Queue(patch, replace=True))
+            st = replace(st, patches=st.patches + 1, planned_end=patch.end())
+            cmds.append(Queue(self._send(patch), replace=True))
         outcome = ps.outcome
         if outcome is PlannerOutcome.SUCCESS:
             if math.isnan(st.goal_t_s):
@@ -149,4 +176,5 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
         out["predicted_collisions"] = inner.predicted_collisions
         out["discarded_patches"] = inner.discarded_patches
         out["patches"] = inner.patches
+        out["lag_compensation"] = self.cfg.lag_compensation
         return out

@@ -391,6 +391,9 @@ class LockstepResult:
     realtime_factor : float
         Simulated over wall time.
     final_p_W : tuple of 3 floats
+    tracking_rms_m, tracking_max_m : float
+        RMS and largest distance from the true position to the setpoint sent at
+        the same tick, over the ticks that streamed a queued sample, metres.
     """
 
     outcome: FlightOutcome
@@ -404,6 +407,8 @@ class LockstepResult:
     wall_time_s: float
     realtime_factor: float
     final_p_W: tuple[float, float, float]
+    tracking_rms_m: float = math.nan
+    tracking_max_m: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -459,7 +464,9 @@ def fly_lockstep(
     -------
     LockstepResult
     """
+    from app.planning.loop import LoopModel, feedforward
     from app.planning.protocol import Goal, ModeSwitch, Outcome
+    from app.runtime.streamer import brake_sample
     from app.sim.camera import DepthRenderer
     from app.sim.world import World
 
@@ -494,7 +501,11 @@ def fly_lockstep(
     veh.start_offboard(hold.p_W, hold.v_W, hold.a_W, hold.yaw_rad)
     pstate = planner.initial_state(s0, goal)
     queue: deque[TrajectorySample] = deque()
+    send_a: deque[NDArray[np.float64]] = deque()
+    brake_from: TrajectorySample | None = None
+    a_max = mission.planner.limits.a_max_m_s2
     last_sent = hold
+    a_sp = hold.a_W
     tracker = _TruthMonitor(world, mission.vehicle.body_radius_m)
     t0 = veh.t_s
     next_frame_t = t0
@@ -506,6 +517,10 @@ def fly_lockstep(
     frames = 0
     rendered = 0
     outcome = FlightOutcome.TIMEOUT
+    loop = LoopModel()
+    track_sq = 0.0
+    track_n = 0
+    track_max = 0.0
     eps = 0.5 * dt
     wall0 = time.perf_counter()
     try:
@@ -522,8 +537,16 @@ def fly_lockstep(
                 rendered += not lazy_frames or frame.rendered  # type: ignore[attr-defined]
                 switches += sum(isinstance(e, ModeSwitch) for e in events)
                 if patch is not None:
+                    # the queue holds the plan (the next patch starts from its end);
+                    # the streamer sends each sample with its feed-forward
+                    a_send = feedforward(patch, loop, mission.planner.limits.j_max_m_s3).a_W if mission.lag_compensation else patch.a_W
+                    # as the runtime queue: a patch replaces what was queued from its start on
+                    while queue and queue[-1].t_s >= float(patch.t_s[0]) - eps:
+                        queue.pop()
+                        send_a.pop()
                     for i in range(len(patch)):
                         queue.append(patch.sample(i))
+                        send_a.append(a_send[i])
                 if pstate.outcome is Outcome.SUCCESS:
                     outcome = FlightOutcome.SUCCESS
                     break
@@ -532,16 +555,28 @@ def fly_lockstep(
                     break
             if now >= next_tick_t - eps:
                 next_tick_t += t_s_s
-                # the streamer: one queued sample per T_s; brake and hold when it runs dry
+                # the streamer: one queued sample per T_s; when the queue runs dry, the
+                # runtime streamer's brake from the last sample sent, to a hold
+                streamed = bool(queue)
                 if queue:
                     last_sent = queue.popleft()
-                elif last_sent.v_W.any() or last_sent.a_W.any():
-                    last_sent = TrajectorySample(now, veh.state.p_W, np.zeros(3), np.zeros(3), last_sent.yaw_rad)
-                veh.send_setpoint(last_sent.p_W, last_sent.v_W, last_sent.a_W, last_sent.yaw_rad)
+                    a_sp = send_a.popleft()
+                    brake_from = None
+                else:
+                    if brake_from is None:
+                        brake_from = last_sent
+                    last_sent = brake_sample(brake_from, now, a_max)
+                    a_sp = last_sent.a_W
+                veh.send_setpoint(last_sent.p_W, last_sent.v_W, a_sp, last_sent.yaw_rad)
                 # truth: path length and clearance of the body sphere, swept per T_s
                 p_now = np.array(veh.sim._p)
                 path += float(np.linalg.norm(p_now - prev_p))
                 prev_p = p_now
+                if streamed:
+                    err = float(np.linalg.norm(p_now - last_sent.p_W))
+                    track_sq += err * err
+                    track_n += 1
+                    track_max = max(track_max, err)
                 if tracker.update(p_now):
                     collisions += 1
                     if stop_on_collision:
@@ -565,6 +600,8 @@ def fly_lockstep(
         wall_time_s=wall,
         realtime_factor=flight / wall if wall > 0 else math.inf,
         final_p_W=(float(prev_p[0]), float(prev_p[1]), float(prev_p[2])),
+        tracking_rms_m=math.sqrt(track_sq / track_n) if track_n else math.nan,
+        tracking_max_m=track_max if track_n else math.nan,
     )
 
 

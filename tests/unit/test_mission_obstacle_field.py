@@ -78,7 +78,9 @@ def test_reaching_the_goal_plane_reports_switches_and_stability_checks():
     assert r["mode_switches"] == 2
     assert r["stability_checks"] == [2.0, 1.0] and r["stability_ok"] is True
     assert 6.0 < r["time_to_goal_s"] < 20.0
-    assert r["path_length_m"] == pytest.approx(1.5 + 8.0 + 1.5, abs=1.2)  # climb, crossing, descent
+    # climb, crossing and descent, plus PX4's overshoot of the plane and back (the
+    # scripted patches step the speed, which no loop follows exactly)
+    assert 1.5 + 8.0 + 1.5 - 0.3 <= r["path_length_m"] <= 1.5 + 8.0 + 1.5 + 2.0
     assert 7.7 <= max(p[0] for p in log["p"]) <= 9.0  # reached the plane (PX4 overshoots a little)
     assert [e[2]["target"] for e in log["events"] if e[1] == "mode_switch"] == ["escape", "goal"]
 
