@@ -278,6 +278,24 @@ class EscapeConfig(_Model):
         )
 
 
+class PointMemoryConfig(_Model):
+    """A short memory of the depth returns planned with (:mod:`app.perception.memory`).
+
+    The shield check sees only the current frame's field of view; an obstacle beside
+    the vehicle, seen from further back, is outside it. With the memory on, a rollout
+    sample nearer than ``min(psi_y, psi_z)`` to a remembered return is a collision.
+    Off: the thesis's check of the current frame alone.
+    """
+
+    enabled: bool = True
+    keep_s: PosFloat = 3.0  # frames older than this are forgotten
+    voxel_m: PosFloat = 0.1  # one point kept per cube of this edge
+    columns: Annotated[int, Field(ge=4, le=640)] = 80  # points across the image (block medians)
+    # returns beyond this optical depth are not kept: the memory is for the near field,
+    # and stereo noise grows like z^2 (4 sigma is 0.36 m at 3 m with the default camera)
+    max_range_m: PosFloat = 3.0
+
+
 class ApfConfig(_Model):
     """Artificial potential field baseline (thesis section 5.5).
 
@@ -322,6 +340,7 @@ class PlannerConfig(_Model):
     limits: LimitsConfig = LimitsConfig()
     escape: EscapeConfig = EscapeConfig()
     apf: ApfConfig = ApfConfig()
+    point_memory: PointMemoryConfig = PointMemoryConfig()
     goal_tolerance_m: PosFloat = 0.3
     stop_speed_m_s: PosFloat = 0.2
     stuck_timeout_s: PosFloat = 8.0

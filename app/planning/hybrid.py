@@ -66,8 +66,18 @@ from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
+from app.perception.memory import PointMemory
 from app.planning.lqr import LawMode, design
-from app.planning.patches import Rollout, RolloutEngine, check_rollout, check_rollouts, follow_yaw, retrace, turn_in_place
+from app.planning.patches import (
+    Rollout,
+    RolloutEngine,
+    check_rollout,
+    check_rollouts,
+    follow_yaw,
+    retrace,
+    stop_along,
+    turn_in_place,
+)
 from app.planning.protocol import (
     CollisionPredicted,
     DiscardReason,
@@ -93,6 +103,8 @@ _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
 # how many of its points are kept (20 m of path)
 _TRAIL_STEP_M = 0.1
 _TRAIL_POINTS = 200
+# a queued end slower than this (m/s) and with less acceleration (m/s^2) is at rest
+_REST_M_S = 1e-6
 # a yaw-scan heading closer than this to the current one is skipped, radians, and
 # how long a scan holds its end heading before the next plan, seconds
 _SCAN_SKIP_RAD = math.radians(10.0)
@@ -158,9 +170,14 @@ class HybridState:
     switches : int
         Number of mode switches so far.
     tail : Trajectory or None
-        The checked-but-not-kept T_safety tail of the last accepted rollout, when it
-        continues the queue (queued instead of braking if the next rollout is
-        discarded).
+        The checked-but-not-kept T_safety tail of the last accepted rollout, from
+        its T_h end (the queued end) on: when the next rollout is discarded, the
+        vehicle brakes to rest along it (:func:`stop_along`) instead of into space
+        no frame has shown.
+    stop : Trajectory or None
+        That stop, while it is the queued end: the next rollout may start from any
+        of its samples (the one ``replan_lead_s`` ahead), so a way on found while
+        braking replaces the rest of the stop.
     memory : tuple of (float, (3,) ndarray)
         Escape points abandoned because the way to them collided, with the time
         they were abandoned (seconds): the search ranks candidates near them last
@@ -175,6 +192,9 @@ class HybridState:
     last_collision_W : (3,) ndarray or None
         The last colliding sample found: the anchor of the escape search from the
         view a yaw scan turned to.
+    seen : PointMemory or None
+        The returns of the recent frames planned with (``planner.point_memory``),
+        against which every rollout is checked too; None when it is off.
     """
 
     mode: Mode
@@ -187,11 +207,13 @@ class HybridState:
     last_progress_s: float
     switches: int = 0
     tail: Trajectory | None = None
+    stop: Trajectory | None = None
     memory: tuple[tuple[float, NDArray[np.float64]], ...] = ()
     trail_W: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
     backouts: int = 0
     scans: int = 0
     last_collision_W: NDArray[np.float64] | None = None
+    seen: PointMemory | None = None
 
 
 def _finite3(name: str, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -334,22 +356,46 @@ class HybridPlanner:
         if dist <= state.best_distance_m - self.cfg.goal_tolerance_m:
             state = replace(state, best_distance_m=dist, last_progress_s=now, scans=0)
 
-        # where the next patch starts: the queued end, or the vehicle if the queue is
-        # empty or already behind us
-        if queue_end is not None and queue_end.t_s >= now - self.cfg.t_s_s:
+        # where the next patch starts: the queued end; the vehicle if the queue is
+        # empty, already behind us, or ends at rest (a stop, a back-out, the move to
+        # the start: the autopilot overshoots a stop and swings back, and a rollout from
+        # the resting end would then ask it to reverse at once, far off the plan)
+        stop = state.stop
+        if stop is not None and not (
+            queue_end is not None
+            and abs(float(queue_end.t_s) - float(stop.t_s[-1])) < 0.5 * self.cfg.t_s_s
+            and np.allclose(queue_end.p_W, stop.p_W[-1], atol=1e-6)
+        ):
+            stop = None  # something else was queued after it
+            state = replace(state, stop=None)
+        from_vehicle = True
+        a_veh = np.zeros(3)  # the tilt the vehicle is taken to have: level, unless braking
+        a0: NDArray[np.float64] | None
+        if stop is not None and queue_end is not None and queue_end.t_s >= now - self.cfg.t_s_s:
+            # braking along a checked stop: plan from its sample a replan lead ahead;
+            # near its end, from the vehicle, braking as the stop has it now
+            i = int(np.searchsorted(stop.t_s, now + self.cfg.replan_lead_s))
+            if i < len(stop) - 1:
+                start = stop.sample(i)
+                t0, p0, v0, a0, yaw0 = start.t_s, start.p_W, start.v_W, start.a_W, start.yaw_rad
+                from_vehicle = False
+            else:
+                a_veh = stop.a_W[min(int(np.searchsorted(stop.t_s, now)), len(stop) - 1)].copy()
+        elif queue_end is not None and queue_end.t_s >= now - self.cfg.t_s_s:
             t0 = float(queue_end.t_s)
             p0 = _finite3("queue_end.p_W", queue_end.p_W)
             v0 = _finite3("queue_end.v_W", queue_end.v_W)
-            a0: NDArray[np.float64] | None = _finite3("queue_end.a_W", queue_end.a_W)
+            a0 = _finite3("queue_end.a_W", queue_end.a_W)
             yaw0 = float(queue_end.yaw_rad)
             if t0 - now > self.cfg.replan_lead_s:
                 state = replace(state, last_ok_s=now)
                 return self._stuck_check(state, now, None, events)
-        else:
+            from_vehicle = False
+        if from_vehicle:
             t0 = now
             p0 = p_veh
-            v0 = _finite3("vehicle_state.v_W", vehicle_state.v_W)
-            a0 = np.zeros(3)  # from the vehicle: start the tilt from level, at j_max
+            v0 = v_veh
+            a0 = a_veh  # the slew at j_max starts from it
             yaw0 = float(vehicle_state.yaw_rad)
         if not self.yawing or not math.isfinite(yaw0):
             yaw0 = self.yaw_rad
@@ -372,6 +418,10 @@ class HybridPlanner:
         if frame is None:
             events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_FRAME))
             return self._stuck_check(state, now, None, events)
+        mcfg = self.cfg.point_memory
+        if mcfg.enabled:
+            seen = state.seen or PointMemory(mcfg.keep_s, mcfg.voxel_m, mcfg.columns, mcfg.max_range_m)
+            state = replace(state, seen=seen.add(frame))
 
         # f: the active law's rollout; from ESCAPE, the GOAL rollout first (its guard)
         plans: list[tuple[Mode, NDArray[np.float64]]] = []
@@ -379,7 +429,7 @@ class HybridPlanner:
             plans.append((Mode.GOAL, state.goal.p_W))
         plans.append((state.mode, state.reference_W))
         rollouts = [self.engine.rollout(_LAW[m], t0, p0, v0, ref, a0_W=a0) for m, ref in plans]
-        verdicts = check_rollouts(self.checker, frame, rollouts)
+        verdicts = check_rollouts(self.checker, frame, rollouts, state.seen)
         free = [i for i, v in enumerate(verdicts) if v.state is CollisionState.FREE]
         if free:
             mode, ref = plans[free[0]]
@@ -403,7 +453,6 @@ class HybridPlanner:
             if hit is None and found is None:
                 events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
                 return self._discarded(state, now, t0, events, out_of_view=True, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
-            own_out_of_view = verdicts[-1].state is CollisionState.OUT_OF_VIEW
             if hit is not None:
                 index = verdicts[hit].index
                 assert index is not None
@@ -419,9 +468,7 @@ class HybridPlanner:
                 # no way out found now; in ESCAPE keep the escape point already held
                 reason = DiscardReason.NO_ESCAPE if found is None else DiscardReason.COLLISION
                 events.append(PatchDiscarded(now, state.mode, reason))
-                return self._discarded(
-                    state, now, t0, events, out_of_view=own_out_of_view, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0
-                )
+                return self._discarded(state, now, t0, events, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
             esc, escape_rollout = found
             # G fired (GOAL -> ESCAPE, or ESCAPE -> ESCAPE); R resets the reference
             events.append(self._switch(now, state, Mode.ESCAPE, x0, esc.point_W))
@@ -442,8 +489,8 @@ class HybridPlanner:
         patch = rollout.patch(keep, yaw)
         tail = None
         if keep == self.engine.n_h:
-            tail = rollout.patch(len(rollout) - 1, yaw).slice(keep)
-        state = replace(state, last_ok_s=now, tail=tail, trail_W=_extend_trail(state.trail_W, patch.p_W))
+            tail = rollout.patch(len(rollout) - 1, yaw, start=keep)
+        state = replace(state, last_ok_s=now, tail=tail, stop=None, trail_W=_extend_trail(state.trail_W, patch.p_W))
         return self._stuck_check(state, now, patch, events)
 
     # ------------------------------------------------------------------ helpers
@@ -487,7 +534,7 @@ class HybridPlanner:
         events.append(YawScan(now, state.mode, yaw0_rad, float(patch.yaw_rad[-1])))
         # the turn is the way on: the progress clock restarts at its end (at most three
         # headings per place, reset by progress or a back-out)
-        state = replace(state, last_ok_s=now, tail=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
+        state = replace(state, last_ok_s=now, tail=None, stop=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
         return state, patch
 
     def _recall(self, state: HybridState, now: float) -> tuple[tuple[float, NDArray[np.float64]], ...]:
@@ -537,7 +584,7 @@ class HybridPlanner:
         tries = free[: ecfg.max_rollouts]
         for batch in (tries[:1], tries[1:]):
             rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k], a0_W=a0_W) for k in batch]
-            for k, rollout, verdict in zip(batch, rollouts, check_rollouts(self.checker, frame, rollouts)):
+            for k, rollout, verdict in zip(batch, rollouts, check_rollouts(self.checker, frame, rollouts, state.seen)):
                 if verdict.state is CollisionState.FREE:
                     return result(int(k)), rollout
         return result(int(free[0])), None
@@ -568,19 +615,26 @@ class HybridPlanner:
     ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
         """No admissible rollout.
 
-        When it only left the view (no collision predicted), queue the last rollout's
-        checked tail if it continues the queue: it was checked, against the frame it
-        was planned with, and it keeps the vehicle moving along the same law (toward
-        the escape point, typically, which a closer camera can no longer see whole).
-        When nothing has been admissible for ``escape.backout_after_s`` and the
-        vehicle is at rest, back out (:meth:`_backout`). Otherwise nothing: the
-        streamer brakes and holds.
+        When the last accepted rollout's checked tail continues the queue, queue a
+        stop along it (:func:`stop_along`): its positions were checked, against the
+        frame it was planned with, and a stop on them is where the vehicle is safe
+        whatever the next frames show (the queued patch alone ends at speed, and the
+        streamer's brake from there would run on into space no frame has shown).
+        When the rollouts only left the view (no collision predicted), the tail is
+        flown on at speed as far as the stop still fits on it (``latest``); after a
+        predicted collision the stop starts at once. The next cycles plan from the
+        stop as it is flown. When nothing has been
+        admissible for ``escape.backout_after_s`` and the vehicle is at rest, yaw-scan
+        or back out (:meth:`_scan`, :meth:`_backout`). Otherwise nothing: the queue
+        flies on, and the streamer brakes to a hold where it runs dry.
         """
         tail = state.tail
         state = replace(state, tail=None)
-        if out_of_view and tail is not None and not self.yawing and abs(float(tail.t_s[0]) - (t0_s + self.cfg.t_s_s)) < 0.5 * self.cfg.t_s_s:
-            events.append(TailQueued(now, state.mode, len(tail)))
-            return self._stuck_check(replace(state, last_ok_s=now), now, tail, events)
+        if tail is not None and abs(float(tail.t_s[0]) - t0_s) < 0.5 * self.cfg.t_s_s and bool(np.any(tail.v_W[0])):
+            lim = self.cfg.limits
+            stop = stop_along(tail, lim.a_max_m_s2, lim.j_max_m_s3, latest=out_of_view)
+            events.append(TailQueued(now, state.mode, len(stop)))
+            return self._stuck_check(replace(state, last_ok_s=now, stop=stop), now, stop, events)
         ecfg = self.cfg.escape
         resting = (
             p0_W is not None
@@ -656,6 +710,7 @@ class HybridPlanner:
             memory=memory,
             trail_W=new_trail,
             tail=None,
+            stop=None,
             backouts=state.backouts + 1,
             scans=0,
             best_distance_m=float(np.linalg.norm(state.goal.p_W - path[-1])),

@@ -36,6 +36,7 @@ from app.config import LimitsConfig, PlannerConfig, ShieldConfig
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, shield_rotation_WS
+from app.perception.memory import PointMemory
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.trajectory import Trajectory
 
@@ -49,6 +50,7 @@ __all__ = [
     "near_field_depth_m",
     "horizon_steps",
     "retrace",
+    "stop_along",
     "turn_in_place",
 ]
 
@@ -334,15 +336,21 @@ class RolloutCheck:
         Per-sample states as the checker returned them.
     blind : int
         Number of leading samples in the near field (see :func:`check_rollout`).
+    remembered : bool
+        The deciding sample is a COLLISION with a remembered return (the point
+        memory), not with the current image.
     """
 
     state: CollisionState
     index: int | None
     states: NDArray[np.int8]
     blind: int
+    remembered: bool = False
 
 
-def check_rollout(checker: CollisionChecker, frame: DepthFrame, rollout: Rollout) -> RolloutCheck:
+def check_rollout(
+    checker: CollisionChecker, frame: DepthFrame, rollout: Rollout, memory: PointMemory | None = None
+) -> RolloutCheck:
     """Batch collision check of every rollout sample against one depth frame.
 
     Samples are checked in one call; the first sample that is not FREE decides.
@@ -354,21 +362,32 @@ def check_rollout(checker: CollisionChecker, frame: DepthFrame, rollout: Rollout
     (psi_y / 2, psi_z / 2) of the vehicle's position at capture or of the rollout's
     start (the queued end: checked, from an earlier frame, with the patch it ends).
 
+    With a point ``memory`` (:class:`app.perception.memory.PointMemory`), every
+    sample, the near field included, is also checked against the returns of recent
+    frames: one nearer than the shield's inscribed half-size ``min(psi_y, psi_z)``
+    to a remembered return, and nearer to it than the rollout's start is, is a
+    COLLISION (a rollout that starts close to an obstacle may still move away).
+
     Parameters
     ----------
     checker : CollisionChecker
     frame : DepthFrame
     rollout : Rollout
+    memory : PointMemory, optional
     """
-    return check_rollouts(checker, frame, [rollout])[0]
+    return check_rollouts(checker, frame, [rollout], memory)[0]
 
 
-def check_rollouts(checker: CollisionChecker, frame: DepthFrame, rollouts: list[Rollout]) -> list[RolloutCheck]:
+def check_rollouts(
+    checker: CollisionChecker, frame: DepthFrame, rollouts: list[Rollout], memory: PointMemory | None = None
+) -> list[RolloutCheck]:
     """:func:`check_rollout` for several rollouts with a single batch call of the checker."""
     if not rollouts:
         return []
     p_all = np.concatenate([r.p_W for r in rollouts])
     states_all = checker.check(frame, p_all)
+    r_mem = min(checker.shield.psi_y_m, checker.shield.psi_z_m)
+    d_mem = memory.distance(p_all, r_mem) if memory is not None else None
     near_field_m = near_field_depth_m(frame.camera, checker.shield, frame.R_WB)
     sh = checker.shield
     R_WS = shield_rotation_WS(sh, frame.R_WB)
@@ -395,13 +414,20 @@ def check_rollouts(checker: CollisionChecker, frame: DepthFrame, rollouts: list[
         states = states_all[start : start + n]
         not_blind = np.flatnonzero(~blind_all[start : start + n])
         blind = int(not_blind[0]) if not_blind.size else n
-        start += n
         bad = np.flatnonzero(states[blind:] != CollisionState.FREE)
-        if bad.size == 0:
-            out.append(RolloutCheck(CollisionState.FREE, None, states, blind))
-        else:
-            i = int(bad[0]) + blind
+        i = int(bad[0]) + blind if bad.size else n
+        j = n
+        if d_mem is not None:
+            d = d_mem[start : start + n]
+            hit = np.flatnonzero(d[1:] < min(r_mem, float(d[0]))) + 1
+            j = int(hit[0]) if hit.size else n
+        start += n
+        if j < i:
+            out.append(RolloutCheck(CollisionState.COLLISION, j, states, blind, remembered=True))
+        elif i < n:
             out.append(RolloutCheck(CollisionState(int(states[i])), i, states, blind))
+        else:
+            out.append(RolloutCheck(CollisionState.FREE, None, states, blind))
     return out
 
 
@@ -472,6 +498,141 @@ def retrace(
     p = P[:-1][keep][k] + u[k] * (s - s_cum[k])[:, None]
     return Trajectory(t0_s + t, p, u[k] * s_dot[:, None], u[k] * s_ddot[:, None], np.full(n, float(yaw_rad)))
 
+
+def _s_curve(v0: float, a0: float, t_s_s: float, a_lim: float, j: float) -> tuple[list[float], list[float], list[float]]:
+    """Arc lengths, speeds and accelerations (each the one applied from its sample) of a stop.
+
+    An S-curve from speed ``v0`` and along-path acceleration ``a0``: the deceleration
+    ramps up at ``j``, holds at ``a_lim`` and eases off at ``j`` so that it reaches
+    zero with the speed (no step of tilt at the end either).
+    """
+    T = t_s_s
+    s, v, a = 0.0, v0, min(max(a0, -a_lim), a_lim)
+    ss, vs, applied = [], [], []
+    for _ in range(100_000):
+        if v <= 1e-9:
+            break
+        if a < 0.0 and v <= a * a / (2.0 * j) + 1e-12:
+            a = min(0.0, a + j * T)  # ease off
+        else:
+            a = max(-a_lim, a - j * T)
+        if v + a * T <= 0.0:
+            a = -v / T  # the last step lands at rest
+        s += v * T + 0.5 * a * T * T
+        v = max(0.0, v + a * T)
+        ss.append(s)
+        vs.append(v)
+        applied.append(a)
+    return ss, vs, applied[1:] + [0.0]
+
+
+def _polyline(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None:
+    """(unit directions, cumulative arc length, start vertex) of the non-degenerate segments."""
+    seg = np.diff(P, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    keep = seg_len > 1e-9
+    if not keep.any():
+        return None
+    seg, seg_len = seg[keep], seg_len[keep]
+    return seg / seg_len[:, None], np.concatenate([[0.0], np.cumsum(seg_len)]), np.flatnonzero(keep)
+
+
+def stop_along(
+    path: Trajectory,
+    a_max_m_s2: float,
+    j_max_m_s3: float | None = None,
+    max_boost: float = 3.0,
+    latest: bool = False,
+) -> Trajectory:
+    """Brake to rest along a checked path: the safe end of a plan that found no successor.
+
+    ``path`` is a checked trajectory from the queued end (sample 0, already queued)
+    on, typically the T_safety tail of the last rollout that was FREE. Flown as it
+    is, it ends at speed, and the streamer's brake from there goes straight on into
+    space no frame has shown; flown as here, the vehicle keeps to the checked
+    positions and slows to rest in an S-curve: the deceleration ramps at ``j_max``
+    (from the along-path acceleration it starts with) to ``a_max`` and eases off at
+    ``j_max`` to reach zero with the speed. With ``latest`` the path is first flown
+    as it is, up to its last sample from which such a stop still ends on it; else the
+    stop starts at once. A path too short to stop on is stopped on harder (both limits
+    scaled), up to ``max_boost`` times; past that the stop runs on along the path's
+    last direction (the only part not checked).
+
+    Parameters
+    ----------
+    path : Trajectory
+        At least 2 samples at a fixed period; sample 0 is the start (not returned).
+    a_max_m_s2 : float
+        Deceleration, m/s^2 (> 0).
+    j_max_m_s3 : float, optional
+        Rate of the deceleration's ramp, m/s^3 (None: a step).
+    max_boost : float
+        Largest multiple of ``a_max`` used to stop within the path (>= 1).
+    latest : bool
+        Fly the path as it is before braking, as long as the stop still fits.
+
+    Returns
+    -------
+    Trajectory
+        Samples from one period after ``path``'s start to rest (the last has zero
+        velocity and acceleration), with the heading of the path's vertex passed.
+    """
+    if len(path) < 2:
+        raise PlanningError(f"stop_along needs a path of at least 2 samples, got {len(path)}")
+    if not (a_max_m_s2 > 0 and max_boost >= 1.0) or (j_max_m_s3 is not None and not j_max_m_s3 > 0):
+        raise PlanningError("stop_along needs a_max > 0, j_max > 0 (or None) and max_boost >= 1")
+    T = float(path.t_s[1] - path.t_s[0])
+    j = math.inf if j_max_m_s3 is None else float(j_max_m_s3)
+
+    def fits(k: int) -> bool:
+        """A stop from sample k at a_max ends on the rest of the path."""
+        geo = _polyline(np.asarray(path.p_W[k:], dtype=float))
+        if geo is None:
+            return True
+        u, s_cum, _ = geo
+        ss, _, _ = _s_curve(max(0.0, float(path.v_W[k] @ u[0])), float(path.a_W[k] @ u[0]), T, a_max_m_s2, j)
+        return not ss or ss[-1] <= float(s_cum[-1])
+
+    if latest and len(path) > 2:
+        lo, hi, best = 1, len(path) - 2, 0
+        while lo <= hi:  # the stop distance barely changes along a tail, the rest shrinks
+            mid = (lo + hi) // 2
+            if fits(mid):
+                best, lo = mid, mid + 1
+            else:
+                hi = mid - 1
+        if best > 0:
+            return Trajectory.concat([path.slice(1, best + 1), _stop_from(path.slice(best), T, a_max_m_s2, j, max_boost)])
+    return _stop_from(path, T, a_max_m_s2, j, max_boost)
+
+
+def _stop_from(path: Trajectory, T: float, a_max_m_s2: float, j: float, max_boost: float) -> Trajectory:
+    """:func:`stop_along` starting at once from ``path``'s sample 0."""
+    P = np.asarray(path.p_W, dtype=float)
+    t0 = float(path.t_s[0])
+    geo = _polyline(P)
+    if geo is None:
+        return Trajectory(np.array([t0 + T]), P[:1].copy(), np.zeros((1, 3)), np.zeros((1, 3)), path.yaw_rad[:1].copy())
+    u, s_cum, vert = geo
+    length = float(s_cum[-1])
+    v0 = max(0.0, float(path.v_W[0] @ u[0]))
+    a0 = float(path.a_W[0] @ u[0])
+    boost = 1.0
+    ss, vs, as_ = _s_curve(v0, a0, T, a_max_m_s2, j)
+    while ss and ss[-1] > length and boost < max_boost:
+        boost = min(max_boost, boost * 1.25)
+        ss, vs, as_ = _s_curve(v0, a0, T, boost * a_max_m_s2, boost * j)
+    if not ss:
+        ss, vs, as_ = [0.0], [0.0], [0.0]
+    s_arr = np.asarray(ss)
+    k = np.clip(np.searchsorted(s_cum, s_arr, side="right") - 1, 0, u.shape[0] - 1)
+    p = P[vert[k]] + u[k] * (s_arr - s_cum[k])[:, None]
+    v = u[k] * np.asarray(vs)[:, None]
+    a = u[k] * np.asarray(as_)[:, None]
+    a[-1] = 0.0
+    n = s_arr.size
+    yaw = np.asarray(path.yaw_rad, dtype=float)[vert[k]]
+    return Trajectory(t0 + T * np.arange(1, n + 1), p, v, a, yaw)
 
 
 def _wrap(a: float) -> float:

@@ -169,13 +169,13 @@ class PatchDiscarded(Event):
 
 @dataclass(frozen=True, eq=False)
 class TailQueued(Event):
-    """No admissible new rollout; the checked T_safety tail of the last one was queued.
+    """No admissible new rollout; a stop along the checked T_safety tail of the last one was queued.
 
     Attributes
     ----------
     mode : Mode
     samples : int
-        Length of the tail queued.
+        Length of the stop queued.
     """
 
     mode: Mode

@@ -7,10 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from app.config import CameraConfig, EscapeConfig, PlannerConfig, ShieldConfig, ShieldFacing
+from app.config import CameraConfig, EscapeConfig, PlannerConfig, PointMemoryConfig, ShieldConfig, ShieldFacing
 from app.perception.camera import CameraModel, DepthFrame
+from app.perception.collision import CollisionState
 from app.planning.hybrid import BackedOut, HybridPlanner, YawScan
 from app.planning.lqr import LawMode
+from app.planning.patches import check_rollout
 from app.planning.protocol import (
     CollisionPredicted,
     DiscardReason,
@@ -22,6 +24,7 @@ from app.planning.protocol import (
     PatchDiscarded,
     Stuck,
     StuckReason,
+    TailQueued,
 )
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
@@ -360,3 +363,59 @@ def test_blocked_at_rest_a_yawing_planner_turns_in_place_before_backing_out() ->
     # still moving faster than a quarter of the stop speed: no turn yet
     st2, patch2, events2 = pl.step(replace(st, last_ok_s=0.0), _vs(t + 2.0, p_end, (0.1, 0, 0)), wall, None)
     assert not any(isinstance(e, YawScan) for e in events2)
+
+
+def test_a_plan_with_no_successor_ends_in_a_stop_on_the_checked_tail_and_replans_from_it() -> None:
+    # without the point memory, so that the wall can go away (a door that opens)
+    pl = _planner(PlannerConfig(point_memory=PointMemoryConfig(enabled=False)))
+    T = CFG.t_s_s
+    st = pl.initial_state(_vs(0.0), GOAL)
+    p0, v0 = np.array([1.0, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
+    st1, patch, _ = pl.step(st, _vs(1.0, p0 - 0.1, v0), _render(p0), _qe(1.2, p0, v0))
+    assert patch is not None and st1.tail is not None
+    end = patch.end()
+    np.testing.assert_allclose(st1.tail.p_W[0], end.p_W)  # the tail starts at the queued end
+    # the next frame shows a wall across the way: no rollout, no escape is admissible
+    now = end.t_s - 0.2
+    wall = _render(end.p_W, wall_x=float(end.p_W[0]) + 1.2)
+    st2, stop, events = pl.step(st1, _vs(now, end.p_W, end.v_W), wall, end)
+    assert any(isinstance(e, TailQueued) for e in events)
+    assert any(isinstance(e, PatchDiscarded) for e in events)
+    assert stop is not None and st2.stop is stop and st2.mode is Mode.GOAL
+    assert stop.t_s[0] == pytest.approx(end.t_s + T)
+    assert np.all(stop.v_W[-1] == 0.0)
+    # braking along the checked positions: straight on here, short of the tail's end
+    np.testing.assert_allclose(stop.p_W[:, 1:], np.broadcast_to(end.p_W[1:], (len(stop), 2)), atol=1e-9)
+    assert end.p_W[0] < stop.p_W[-1, 0] <= st1.tail.p_W[-1, 0]
+    assert np.all(np.diff(np.linalg.norm(stop.v_W, axis=1)) <= 1e-12)
+    # the wall has gone: a way on found while braking replaces the rest of the stop,
+    # from its sample a replan lead ahead
+    k = 10
+    now3 = float(stop.t_s[k])
+    st3, patch3, _ = pl.step(st2, _vs(now3, stop.p_W[k], stop.v_W[k]), _render(stop.p_W[k]), stop.end())
+    i = int(np.searchsorted(stop.t_s, now3 + CFG.replan_lead_s))
+    assert patch3 is not None and st3.stop is None
+    assert patch3.t_s[0] == pytest.approx(stop.t_s[i] + T)
+    np.testing.assert_allclose(patch3.p_W[0], stop.p_W[i] + stop.v_W[i] * T + stop.a_W[i] * T**2 / 2, atol=0.01)
+
+
+def test_an_obstacle_seen_before_blocks_the_way_after_it_left_the_view() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    p0, v0 = np.array([1.0, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
+    box = ((3.2, 0.0, 1.5), (0.4, 0.4, 4.0))
+    # first seen from afar: the planner escapes around it
+    st1, patch, events = pl.step(st, _vs(1.0, p0, v0), _render(p0, boxes=[box]), _qe(1.2, p0, v0))
+    assert any(isinstance(e, CollisionPredicted) for e in events)
+    assert st1.seen is not None and len(st1.seen) > 0
+    # a frame that no longer shows it (a depth dropout): the GOAL rollout through it
+    # is still a collision, with the remembered returns
+    r = pl.engine.rollout(LawMode.GOAL, 1.2, p0, v0, GOAL.p_W, a0_W=np.zeros(3))
+    blank = _render(p0)
+    assert check_rollout(pl.checker, blank, r).state is not CollisionState.COLLISION
+    v = check_rollout(pl.checker, blank, r, st1.seen)
+    assert v.state is CollisionState.COLLISION and v.remembered
+    # off: the thesis's check of the current frame alone
+    off = _planner(PlannerConfig(point_memory=PointMemoryConfig(enabled=False)))
+    st_off, _, _ = off.step(off.initial_state(_vs(0.0), GOAL), _vs(1.0, p0, v0), _render(p0, boxes=[box]), _qe(1.2, p0, v0))
+    assert st_off.seen is None

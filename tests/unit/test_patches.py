@@ -6,14 +6,18 @@ import numpy as np
 import pytest
 
 from app.config import CameraConfig, LimitsConfig, PlannerConfig, ShieldConfig
+from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.planning.lqr import LawMode, design
-from app.planning.patches import RolloutEngine, check_rollout, near_field_depth_m
+from app.perception.memory import PointMemory
+from app.planning.patches import RolloutEngine, check_rollout, check_rollouts, near_field_depth_m, stop_along
+from app.planning.trajectory import Trajectory
 
 CFG = PlannerConfig()
 ENGINE = RolloutEngine(CFG, design(CFG))
 CAMERA = CameraModel.from_config(CameraConfig(width_px=320, height_px=180))
+CHECKER = CollisionChecker(CAMERA, ShieldConfig())
 
 
 def _wall_frame(x_wall: float, p_W=(0.0, 0.0, 1.5)) -> DepthFrame:
@@ -229,3 +233,122 @@ def test_a_queued_acceleration_must_be_finite() -> None:
 
     with pytest.raises(PlanningError, match="a0_W"):
         ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5), a0_W=(np.nan, 0, 0))
+
+
+# --------------------------------------------------------------------------- stop_along
+
+
+def _path(speed: float = 1.5, n: int = 46, curve: float = 0.2) -> Trajectory:
+    """A checked tail: moving at ``speed`` along x, curving toward +y, from the queued end."""
+    T = CFG.t_s_s
+    t = 5.0 + T * np.arange(n)
+    tau = t - t[0]
+    p = np.stack([speed * tau, curve * tau**2, np.full(n, 1.5)], axis=1)
+    v = np.stack([np.full(n, speed), 2 * curve * tau, np.zeros(n)], axis=1)
+    a = np.stack([np.zeros(n), np.full(n, 2 * curve), np.zeros(n)], axis=1)
+    return Trajectory(t, p, v, a, np.full(n, 0.3))
+
+
+def _off_polyline(q: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Distance of each point q (M, 3) to the polyline P (N, 3)."""
+    a, b = P[:-1], P[1:]
+    ab = b - a
+    w = np.clip(np.einsum("mkj,kj->mk", q[:, None, :] - a[None], ab) / np.einsum("kj,kj->k", ab, ab), 0, 1)
+    c = a[None] + w[..., None] * ab[None]
+    return np.min(np.linalg.norm(q[:, None, :] - c, axis=2), axis=1)
+
+
+def test_a_stop_keeps_to_the_checked_path_and_ends_at_rest_within_the_limits() -> None:
+    path = _path()
+    st = stop_along(path, 2.0, 4.0)
+    T = CFG.t_s_s
+    np.testing.assert_allclose(st.t_s, path.t_s[0] + T * np.arange(1, len(st) + 1))
+    assert np.max(_off_polyline(st.p_W, path.p_W)) < 1e-9  # every position was checked
+    assert np.all(st.v_W[-1] == 0.0) and np.all(st.a_W[-1] == 0.0)
+    speed = np.linalg.norm(st.v_W, axis=1)
+    assert np.all(np.diff(speed) <= 1e-12)  # slows down, never speeds up (a0 along the path is 0)
+    a_along = np.einsum("ij,ij->i", st.a_W[:-1], st.v_W[:-1] / np.maximum(speed[:-1, None], 1e-12))
+    assert np.all(a_along >= -2.0 - 1e-9)
+    assert np.all(np.abs(np.diff(a_along[:-1])) <= 4.0 * T + 1e-9)  # the ramp, before the last step
+    # from 1.5 m/s: about v^2 / 2a plus the ramp's share, well within the 1.35 m tail
+    arc = np.sum(np.linalg.norm(np.diff(np.vstack([path.p_W[:1], st.p_W]), axis=0), axis=1))
+    assert 1.5**2 / 4.0 < arc < 1.5**2 / 4.0 + 1.5 * 0.5
+    assert np.all(st.yaw_rad == 0.3)
+
+
+def test_a_path_too_short_to_stop_on_is_stopped_on_harder() -> None:
+    long = stop_along(_path(), 2.0, 4.0)
+    path = _path(n=16)  # 0.3 s: 0.45 m, less than the 0.9 m a 2 m/s^2 stop takes
+    st = stop_along(path, 2.0, 4.0)
+    # on the path, then straight on along its last direction
+    ext = np.vstack([path.p_W, path.p_W[-1] + 10.0 * (path.p_W[-1] - path.p_W[-2])])
+    assert np.max(_off_polyline(st.p_W, ext)) < 1e-9
+    assert np.all(st.v_W[-1] == 0.0)
+    a = np.linalg.norm(st.a_W, axis=1)
+    assert 2.0 < a.max() <= 3.0 * 2.0 + 1e-9
+    arc = lambda tr, p0: np.sum(np.linalg.norm(np.diff(np.vstack([p0, tr.p_W]), axis=0), axis=1))
+    assert arc(st, path.p_W[:1]) < 0.8 * arc(long, path.p_W[:1])
+
+
+def test_the_latest_stop_flies_the_path_as_it_is_until_the_stop_just_fits() -> None:
+    path = _path()
+    now = stop_along(path, 2.0, 4.0)
+    late = stop_along(path, 2.0, 4.0, latest=True)
+    assert np.max(_off_polyline(late.p_W, path.p_W)) < 1e-9
+    assert np.all(late.v_W[-1] == 0.0)
+    # the first samples are the path's own, at speed, then the same S-curve
+    m = min(len(late), len(path) - 1)
+    k = int(np.flatnonzero(np.any(late.v_W[:m] != path.v_W[1 : m + 1], axis=1))[0])
+    assert k > 5
+    np.testing.assert_allclose(late.p_W[:k], path.p_W[1 : k + 1])
+    # it ends further along than the stop at once, and on the path (the stop fits)
+    assert late.p_W[-1, 0] > now.p_W[-1, 0] + 0.2
+    assert late.p_W[-1, 0] <= path.p_W[-1, 0] + 1e-9
+
+
+def test_a_stop_from_rest_is_one_sample_at_rest() -> None:
+    path = _path(speed=0.0, curve=0.0)
+    st = stop_along(path, 2.0, 4.0)
+    assert len(st) == 1 and np.all(st.v_W == 0.0)
+    np.testing.assert_allclose(st.p_W[0], path.p_W[0])
+
+
+@pytest.mark.parametrize("kw", [{"a_max_m_s2": 0.0}, {"j_max_m_s3": -1.0}, {"max_boost": 0.5}])
+def test_stop_along_refuses_bad_limits(kw) -> None:
+    args = {"a_max_m_s2": 2.0, "j_max_m_s3": 4.0} | kw
+    with pytest.raises(PlanningError):
+        stop_along(_path(), **args)
+    with pytest.raises(PlanningError, match="2 samples"):
+        stop_along(_path().slice(0, 1), 2.0)
+
+
+# --------------------------------------------------------------------------- point memory
+
+
+def test_a_remembered_obstacle_the_current_image_does_not_show_is_a_collision() -> None:
+    r = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (1.5, 0, 0), (20, 0, 1.5))
+    now = _wall_frame(11.0)  # the current image: open space
+    assert check_rollout(CHECKER, now, r).state is CollisionState.FREE
+    seen = PointMemory().add(_wall_frame(1.2))  # an earlier frame saw a wall at 1.2 m
+    v = check_rollout(CHECKER, now, r, seen)
+    assert v.state is CollisionState.COLLISION and v.remembered
+    # the first sample within min(psi_y, psi_z) of the wall
+    r_mem = min(ShieldConfig().psi_y_m, ShieldConfig().psi_z_m)
+    first = int(np.flatnonzero(r.p_W[:, 0] >= 1.2 - r_mem)[0])
+    assert abs(v.index - first) <= 1
+    # the same rollout in a batch, beside one that stays clear of it
+    short = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (0.3, 0, 1.5))
+    both = check_rollouts(CHECKER, now, [short, r], seen)
+    assert both[0].state is CollisionState.FREE and both[1].remembered
+
+
+def test_a_rollout_moving_away_from_a_remembered_point_near_its_start_is_free() -> None:
+    r = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5))
+    now = _wall_frame(11.0)
+    # a wall 0.1 m behind the start (seen when the vehicle faced it)
+    R, p = np.diag([-1.0, -1.0, 1.0]), np.array([1.1, 0.0, 1.5])  # facing -x
+    _, o = CAMERA.camera_pose_W(R, p)
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), o[0] + 0.1, dtype=np.float32)
+    seen = PointMemory().add(DepthFrame(depth, 0.0, R, p, CAMERA))
+    assert seen.distance(r.p_W[:1], 1.0)[0] < 0.25
+    assert check_rollout(CHECKER, now, r, seen).state is CollisionState.FREE

@@ -1,0 +1,129 @@
+"""A short memory of the points the camera has seen, for what it no longer sees.
+
+The shield check of :mod:`app.perception.collision` certifies free space inside the
+pyramid from the camera to each shield square. Close to the vehicle that pyramid is
+narrow: an obstacle beside the vehicle, seen a second ago from further back, is
+outside the field of view now, and a rollout that turns or slides toward it is FREE
+in the current image while the body sweeps through it. The thesis flies only what the
+current frame shows; this memory keeps the returns of the last ``keep_s`` seconds of
+frames that were planned with, one point per ``voxel_m`` cube, in F_W, and a rollout
+sample nearer than the shield's inscribed half-size (``min(psi_y, psi_z)``) to any of
+them is a collision (see :func:`app.planning.patches.check_rollouts`).
+
+A memory is a value: :meth:`PointMemory.add` returns a new one, so the planner's
+step stays pure. Poses are the frames' own (the vehicle's estimate at capture): on a
+real vehicle the memory is as good as the estimate's drift over ``keep_s``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from app.errors import PerceptionError
+from app.perception.camera import DepthFrame
+
+__all__ = ["PointMemory"]
+
+# voxel keys packed into one int64: 21 bits a component (+-1e6 voxels: +-100 km at 0.1 m)
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+
+
+@dataclass(frozen=True, eq=False)
+class PointMemory:
+    """Points seen in recent frames, one per voxel, with the stamp of the newest sighting.
+
+    Attributes
+    ----------
+    keep_s : float
+        Frames older than this (from the newest) are forgotten, seconds.
+    voxel_m : float
+        Edge of the cubes points are merged in, metres.
+    columns : int
+        The image is cut into square blocks, this many across; each block's median
+        depth is one point, on its centre pixel's ray.
+    max_range_m : float
+        Returns farther than this (optical depth) are not kept, metres.
+    points_W : (N, 3) ndarray
+    stamps_s : (N,) ndarray
+    """
+
+    keep_s: float = 3.0
+    voxel_m: float = 0.1
+    columns: int = 80
+    max_range_m: float = 3.0
+    points_W: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
+    stamps_s: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
+
+    def __post_init__(self) -> None:
+        if not (self.keep_s > 0 and self.voxel_m > 0 and self.columns >= 1 and self.max_range_m > 0):
+            raise PerceptionError("point memory needs keep_s, voxel_m, max_range_m > 0 and columns >= 1")
+
+    def __len__(self) -> int:
+        return int(self.points_W.shape[0])
+
+    def add(self, frame: DepthFrame) -> "PointMemory":
+        """This memory with ``frame``'s valid returns added and stale ones dropped."""
+        cam = frame.camera
+        b = max(1, cam.width_px // self.columns)  # block edge, pixels
+        h, w = cam.height_px // b, cam.width_px // b
+        if h == 0 or w == 0:
+            raise PerceptionError(f"{self.columns} columns do not fit a {cam.width_px}x{cam.height_px} image")
+        # one point a block: the median of a 3 x 3 lattice of its pixels (holes and
+        # invalid pixels as far), which no single wild pixel moves and which cuts the
+        # stereo noise by about 2.4
+        g = max(1, b // 3)
+        offs = [b // 2 + g * k for k in (-1, 0, 1)] if b >= 3 else [b // 2] * 3
+        raw = np.asarray(frame.depth_m)
+        with np.errstate(invalid="ignore"):
+            lattice = np.stack(
+                [raw[oi : oi + h * b : b, oj : oj + w * b : b][:h, :w] for oi in offs for oj in offs], axis=2
+            ).astype(np.float64)
+            lattice[~(lattice >= cam.min_range_m)] = np.inf  # NaN and too near: far
+        d = np.partition(lattice, 4, axis=2)[:, :, 4]
+        x = ((b // 2 + b * np.arange(w)) - cam.cx_px) / cam.fx_px
+        y = ((b // 2 + b * np.arange(h)) - cam.cy_px) / cam.fy_px
+        ok = d <= min(cam.max_range_m, self.max_range_m)
+        ii, jj = np.nonzero(ok)
+        dz = d[ii, jj]
+        rays = np.stack([x[jj] * dz, y[ii] * dz, dz], axis=1)
+        R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
+        new = p_WC_W + rays @ R_WC.T
+        t = float(frame.stamp_s)
+        if not math.isfinite(t):
+            raise PerceptionError(f"frame stamp must be finite, got {frame.stamp_s!r}")
+        young = self.stamps_s >= t - self.keep_s
+        pts = np.concatenate([new, self.points_W[young]])
+        stamps = np.concatenate([np.full(new.shape[0], t), self.stamps_s[young]])
+        if pts.shape[0] == 0:
+            return PointMemory(self.keep_s, self.voxel_m, self.columns, self.max_range_m)
+        k = np.floor(pts / self.voxel_m).astype(np.int64) + _OFFSET
+        if int(k.min()) < 0 or int(k.max()) >= (1 << _BITS):
+            raise PerceptionError("point memory: a return lies too far from the origin to index")
+        key = (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
+        # the first of each voxel: the new frame's points come first, so the newest stays
+        _, first = np.unique(key, return_index=True)
+        return PointMemory(self.keep_s, self.voxel_m, self.columns, self.max_range_m, pts[first], stamps[first])
+
+    @cached_property
+    def _tree(self) -> cKDTree:
+        return cKDTree(self.points_W)
+
+    def distance(self, q_W: ArrayLike, upper_m: float) -> NDArray[np.float64]:
+        """Distance (M,) from each query point (M, 3) to the nearest point kept, metres.
+
+        ``inf`` where none is within ``upper_m`` (the search stops there).
+        """
+        q = np.asarray(q_W, dtype=float)
+        if q.ndim != 2 or q.shape[1] != 3 or not np.isfinite(q).all():
+            raise PerceptionError(f"q_W must be a finite (M, 3) array, got shape {q.shape}")
+        if len(self) == 0 or q.shape[0] == 0:
+            return np.full(q.shape[0], np.inf)
+        dist, _ = self._tree.query(q, k=1, distance_upper_bound=float(upper_m))
+        return np.asarray(dist, dtype=float)

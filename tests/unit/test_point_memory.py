@@ -1,0 +1,94 @@
+"""The point memory: where remembered returns lie, what is kept, forgotten and refused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.config import CameraConfig
+from app.errors import PerceptionError
+from app.perception.camera import CameraModel, DepthFrame
+from app.perception.memory import PointMemory
+
+CAMERA = CameraModel.from_config(CameraConfig(width_px=320, height_px=180))
+
+
+def _wall(x_wall: float, p_W=(0.0, 0.0, 1.5), stamp_s: float = 0.0) -> DepthFrame:
+    """Level camera at p_W facing the wall x = x_wall (optical depth = distance along x)."""
+    p = np.asarray(p_W, float)
+    _, o = CAMERA.camera_pose_W(np.eye(3), p)
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), x_wall - o[0], dtype=np.float32)
+    return DepthFrame(depth, stamp_s, np.eye(3), p, CAMERA)
+
+
+def test_a_wall_is_remembered_on_the_wall_one_point_per_voxel() -> None:
+    mem = PointMemory().add(_wall(2.0))
+    pts = mem.points_W
+    assert len(mem) > 100
+    np.testing.assert_allclose(pts[:, 0], 2.0, atol=1e-6)
+    # one point per 0.1 m cube
+    keys = np.floor(pts / mem.voxel_m).astype(int)
+    assert len(np.unique(keys, axis=0)) == len(mem)
+    # the points span the field of view at 2 m (about 2 m either side, for 90 deg)
+    half_w = 2.0 * (CAMERA.width_px / 2) / CAMERA.fx_px
+    assert pts[:, 1].min() < -0.9 * half_w and pts[:, 1].max() > 0.9 * half_w
+
+
+def test_distance_is_to_the_nearest_point_and_inf_beyond_the_bound() -> None:
+    mem = PointMemory().add(_wall(2.0))
+    d = mem.distance(np.array([[1.8, 0.0, 1.5], [1.0, 0.0, 1.5]]), 0.25)
+    assert d[0] == pytest.approx(0.2, abs=0.06)  # the lattice of points is 0.05-0.1 m apart
+    assert d[1] == np.inf
+
+
+def test_returns_beyond_the_range_are_not_kept_and_stale_ones_are_forgotten() -> None:
+    assert len(PointMemory(max_range_m=3.0).add(_wall(3.5))) == 0
+    mem = PointMemory(keep_s=1.0).add(_wall(2.0, stamp_s=0.0))
+    mem = mem.add(_wall(2.5, stamp_s=0.5))
+    assert set(np.round(mem.points_W[:, 0], 3)) == {2.0, 2.5}
+    mem = mem.add(_wall(2.8, stamp_s=1.2))  # the first is now 1.2 s old
+    assert set(np.round(mem.points_W[:, 0], 3)) == {2.5, 2.8}
+    # a voxel seen again carries the newest stamp
+    again = mem.add(_wall(2.8, stamp_s=1.3))
+    assert len(again) == len(mem) and again.stamps_s.max() == pytest.approx(1.3)
+
+
+def test_one_wild_pixel_or_holes_make_no_point() -> None:
+    f = _wall(2.0)
+    depth = np.full_like(f.depth_m, np.nan)  # nothing valid ...
+    depth[90, 160] = 0.8  # ... but one wild pixel in front of the vehicle
+    wild = DepthFrame(depth, 0.0, np.eye(3), f.p_WB_W, CAMERA)
+    assert len(PointMemory().add(wild)) == 0
+    holes = f.depth_m.copy()
+    holes[::7, ::5] = np.nan
+    mem = PointMemory().add(DepthFrame(holes, 0.0, np.eye(3), f.p_WB_W, CAMERA))
+    assert len(mem) > 100 and np.allclose(mem.points_W[:, 0], 2.0)
+
+
+def test_points_follow_the_pose_at_capture() -> None:
+    yaw = np.radians(90.0)
+    R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+    p = np.array([1.0, 2.0, 1.5])
+    _, o = CAMERA.camera_pose_W(R, p)
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), 2.0, dtype=np.float32)
+    mem = PointMemory().add(DepthFrame(depth, 0.0, R, p, CAMERA))
+    # facing +y: the wall is the plane y = o_y + 2
+    np.testing.assert_allclose(mem.points_W[:, 1], o[1] + 2.0, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kw", [{"keep_s": 0.0}, {"voxel_m": -0.1}, {"columns": 0}, {"max_range_m": 0.0}]
+)
+def test_bad_settings_are_refused(kw) -> None:
+    with pytest.raises(PerceptionError):
+        PointMemory(**kw)
+
+
+def test_bad_queries_are_refused() -> None:
+    mem = PointMemory().add(_wall(2.0))
+    with pytest.raises(PerceptionError, match="finite"):
+        mem.distance(np.array([[np.nan, 0.0, 0.0]]), 0.25)
+    with pytest.raises(PerceptionError, match="shape"):
+        mem.distance(np.zeros(3), 0.25)
+    assert mem.distance(np.zeros((0, 3)), 0.25).shape == (0,)
+    assert np.all(PointMemory().distance(np.zeros((2, 3)), 0.25) == np.inf)
