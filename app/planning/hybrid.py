@@ -48,6 +48,13 @@ the first sample that satisfies the mode's exit guard, so the jump happens exact
 there on the next step. Every jump is an event with ``V_1(x_s) - V_2(x_s)``
 (eq. 4.13).
 
+When a step finds no admissible rollout, the last accepted one's checked T_safety
+tail is queued as a stop on its own positions (:func:`stop_along`), and the next
+steps plan from that stop as it is flown: the vehicle never runs past what was
+checked at speed. Every rollout is also checked against a short memory of the depth
+returns planned with (``planner.point_memory``), for obstacles beside the vehicle
+that have left the camera's view.
+
 "Stuck" (thesis Fig. 5.13) is no admissible patch, or no progress toward the goal
 (``goal_tolerance_m`` closer), for ``stuck_timeout_s``; the outcome becomes STUCK and
 the planner stops producing patches (the streamer brakes and holds).

@@ -60,9 +60,8 @@ def test_square_gates_passes_every_gate_without_touching_a_frame(tmp_path: Path)
 
 
 @pytest.mark.xfail(
-    reason="known limit: in some real-time runs the body sphere grazes an obstacle on the "
-    "way (clearance is often only 0.02-0.05 m because the autopilot lags the checked plan "
-    "by about 0.3 m in turns); see README Known limits",
+    reason="known limit: about a third of real-time runs end stuck (the planner's "
+    "no-progress detector) instead of at the goal plane; see README Known limits",
     strict=False,
 )
 def test_obstacle_field_reaches_the_goal_plane_without_collision(tmp_path: Path) -> None:
