@@ -360,10 +360,12 @@ class MavsdkVehicle:
             missing.append("home position")
         if not self._have_position:
             missing.append("position telemetry")
+        if self._landed is LandedState.UNKNOWN:
+            missing.append("landed state")  # EXTENDED_SYS_STATE: take-off and landing wait on it
         return missing
 
     async def wait_ready(self) -> None:
-        """Wait until local position and home are reported ok and position streams.
+        """Wait until local position and home are ok, position streams and the landed state is known.
 
         Pre-arm checks are not waited for here: PX4 reports them failing for a few
         seconds after boot, and :meth:`arm` retries through that.
