@@ -110,8 +110,6 @@ _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
 # how many of its points are kept (20 m of path)
 _TRAIL_STEP_M = 0.1
 _TRAIL_POINTS = 200
-# a queued end slower than this (m/s) and with less acceleration (m/s^2) is at rest
-_REST_M_S = 1e-6
 # a yaw-scan heading closer than this to the current one is skipped, radians, and
 # how long a scan holds its end heading before the next plan, seconds
 _SCAN_SKIP_RAD = math.radians(10.0)
@@ -363,10 +361,9 @@ class HybridPlanner:
         if dist <= state.best_distance_m - self.cfg.goal_tolerance_m:
             state = replace(state, best_distance_m=dist, last_progress_s=now, scans=0)
 
-        # where the next patch starts: the queued end; the vehicle if the queue is
-        # empty, already behind us, or ends at rest (a stop, a back-out, the move to
-        # the start: the autopilot overshoots a stop and swings back, and a rollout from
-        # the resting end would then ask it to reverse at once, far off the plan)
+        # where the next patch starts: the queued end, or the vehicle if the queue is
+        # empty or already behind us; while a checked stop is flown, its sample a
+        # replan lead ahead, and near its end the vehicle, with the stop's deceleration
         stop = state.stop
         if stop is not None and not (
             queue_end is not None
@@ -630,10 +627,10 @@ class HybridPlanner:
         When the rollouts only left the view (no collision predicted), the tail is
         flown on at speed as far as the stop still fits on it (``latest``); after a
         predicted collision the stop starts at once. The next cycles plan from the
-        stop as it is flown. When nothing has been
-        admissible for ``escape.backout_after_s`` and the vehicle is at rest, yaw-scan
-        or back out (:meth:`_scan`, :meth:`_backout`). Otherwise nothing: the queue
-        flies on, and the streamer brakes to a hold where it runs dry.
+        stop as it is flown. When nothing has been admissible for
+        ``escape.backout_after_s`` and the vehicle is at rest, yaw-scan or back out
+        (:meth:`_scan`, :meth:`_backout`). Otherwise nothing: the queue flies on, and
+        the streamer brakes to a hold where it runs dry.
         """
         tail = state.tail
         state = replace(state, tail=None)
