@@ -60,8 +60,9 @@ def test_square_gates_passes_every_gate_without_touching_a_frame(tmp_path: Path)
 
 
 @pytest.mark.xfail(
-    reason="known limit: about a third of real-time runs end stuck (the planner's "
-    "no-progress detector) instead of at the goal plane; see README Known limits",
+    reason="known limit: about half of real-time runs end stuck (the planner's "
+    "no-progress detector) instead of at the goal plane, and a back-out can graze; "
+    "see README Known limits",
     strict=False,
 )
 def test_obstacle_field_reaches_the_goal_plane_without_collision(tmp_path: Path) -> None:
