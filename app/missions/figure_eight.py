@@ -55,14 +55,11 @@ from app.missions.base import (
     min_jerk_trajectory,
     move_duration_s,
 )
-from app.planning.loop import LoopModel, Px4PositionGains, identify_loop
+from app.planning.loop import LoopModel, identify_loop
 from app.planning.references import FigureEight as FigureEightReference
 from app.planning.trajectory import Trajectory
 
 __all__ = [
-    "Px4PositionGains",
-    "LoopModel",
-    "identify_loop",
     "HarmonicSetpoint",
     "fit_harmonics",
     "FigureEight",
@@ -232,8 +229,8 @@ class FigureEight(PhasedMission[FigureEightState]):
     Parameters
     ----------
     cfg : FigureEightMission
-    gains : Px4PositionGains, optional
-        The prior model of the autopilot.
+    prior : LoopModel, optional
+        The prior model of the autopilot (PX4's default gains).
     """
 
     def __init__(self, cfg: FigureEightMission, prior: LoopModel = LoopModel()) -> None:

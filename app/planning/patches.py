@@ -431,6 +431,26 @@ def check_rollouts(
     return out
 
 
+def _polyline(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None:
+    """(unit directions, cumulative arc length, start vertex) of the non-degenerate segments."""
+    seg = np.diff(P, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    keep = seg_len > 1e-9
+    if not keep.any():
+        return None
+    seg, seg_len = seg[keep], seg_len[keep]
+    return seg / seg_len[:, None], np.concatenate([[0.0], np.cumsum(seg_len)]), np.flatnonzero(keep)
+
+
+def _on_polyline(
+    P: NDArray[np.float64], geo: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]], s: NDArray[np.float64]
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """(segment index, point) at arc lengths ``s`` along ``P`` (past the end: on along the last segment)."""
+    u, s_cum, vert = geo
+    k = np.clip(np.searchsorted(s_cum, s, side="right") - 1, 0, u.shape[0] - 1)
+    return k, P[vert[k]] + u[k] * (s - s_cum[k])[:, None]
+
+
 def retrace(
     path_W: ArrayLike, t0_s: float, t_s_s: float, v_max_m_s: float, a_max_m_s2: float, yaw_rad: float
 ) -> Trajectory:
@@ -465,14 +485,11 @@ def retrace(
         raise PlanningError(f"path_W must be a finite (M >= 2, 3) array, got shape {P.shape}")
     if not (v_max_m_s > 0 and a_max_m_s2 > 0 and t_s_s > 0 and math.isfinite(t0_s)):
         raise PlanningError("retrace needs v_max, a_max, T_s > 0 and a finite t0")
-    seg = np.diff(P, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1)
-    keep = seg_len > 1e-9
-    seg, seg_len = seg[keep], seg_len[keep]
-    if seg_len.size == 0:
+    geo = _polyline(P)
+    if geo is None:
         raise PlanningError("path_W has no length")
-    s_cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    length = float(s_cum[-1])
+    u = geo[0]
+    length = float(geo[1][-1])
     # trapezoid (a triangle when the path is too short to reach v_max)
     v_top = min(v_max_m_s, math.sqrt(a_max_m_s2 * length))
     t_ramp = v_top / a_max_m_s2
@@ -492,10 +509,7 @@ def retrace(
     s_dot = np.where(t < t_ramp, a_max_m_s2 * t, np.where(t < t_total - t_ramp, v_top, a_max_m_s2 * (t_total - t)))
     s_ddot = np.where(t < t_ramp, a_max_m_s2, np.where(t < t_total - t_ramp, 0.0, -a_max_m_s2))
     s_ddot[-1] = 0.0
-    s = np.clip(s, 0.0, length)
-    k = np.clip(np.searchsorted(s_cum, s, side="right") - 1, 0, seg.shape[0] - 1)
-    u = seg / seg_len[:, None]
-    p = P[:-1][keep][k] + u[k] * (s - s_cum[k])[:, None]
+    k, p = _on_polyline(P, geo, np.clip(s, 0.0, length))
     return Trajectory(t0_s + t, p, u[k] * s_dot[:, None], u[k] * s_ddot[:, None], np.full(n, float(yaw_rad)))
 
 
@@ -524,17 +538,6 @@ def _s_curve(v0: float, a0: float, t_s_s: float, a_lim: float, j: float) -> tupl
         vs.append(v)
         applied.append(a)
     return ss, vs, applied[1:] + [0.0]
-
-
-def _polyline(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None:
-    """(unit directions, cumulative arc length, start vertex) of the non-degenerate segments."""
-    seg = np.diff(P, axis=0)
-    seg_len = np.linalg.norm(seg, axis=1)
-    keep = seg_len > 1e-9
-    if not keep.any():
-        return None
-    seg, seg_len = seg[keep], seg_len[keep]
-    return seg / seg_len[:, None], np.concatenate([[0.0], np.cumsum(seg_len)]), np.flatnonzero(keep)
 
 
 def stop_along(
@@ -625,11 +628,9 @@ def _stop_from(path: Trajectory, T: float, a_max_m_s2: float, j: float, max_boos
     if not ss:
         ss, vs, as_ = [0.0], [0.0], [0.0]
     s_arr = np.asarray(ss)
-    k = np.clip(np.searchsorted(s_cum, s_arr, side="right") - 1, 0, u.shape[0] - 1)
-    p = P[vert[k]] + u[k] * (s_arr - s_cum[k])[:, None]
+    k, p = _on_polyline(P, geo, s_arr)
     v = u[k] * np.asarray(vs)[:, None]
-    a = u[k] * np.asarray(as_)[:, None]
-    a[-1] = 0.0
+    a = u[k] * np.asarray(as_)[:, None]  # the last is zero: the S-curve ends at rest
     n = s_arr.size
     yaw = np.asarray(path.yaw_rad, dtype=float)[vert[k]]
     return Trajectory(t0 + T * np.arange(1, n + 1), p, v, a, yaw)

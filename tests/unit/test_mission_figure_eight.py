@@ -13,7 +13,8 @@ import pytest
 from app.config import FigureEightMission, load_mission
 from app.missions import make_mission
 from app.missions.base import Arm, Event, Finish, Hold, Land, Observation, Outcome, Phase, Queue, StartOffboard, Takeoff, min_jerk_trajectory
-from app.missions.figure_eight import HarmonicSetpoint, LoopModel, identify_loop
+from app.missions.figure_eight import HarmonicSetpoint
+from app.planning.loop import LoopModel, identify_loop
 from app.planning.trajectory import Trajectory
 from app.sim.controller import Setpoint
 from app.sim.dynamics import SimVehicle
