@@ -283,7 +283,7 @@ class PointMemoryConfig(_Model):
 
     The shield check sees only the current frame's field of view; an obstacle beside
     the vehicle, seen from further back, is outside it. With the memory on, a rollout
-    sample nearer than ``min(psi_y, psi_z)`` to a remembered return is a collision.
+    sample nearer than ``radius_m`` to a remembered return is a collision.
     Off: the thesis's check of the current frame alone.
     """
 
@@ -294,6 +294,9 @@ class PointMemoryConfig(_Model):
     # returns beyond this optical depth are not kept: the memory is for the near field,
     # and stereo noise grows like z^2 (4 sigma is 0.36 m at 3 m with the default camera)
     max_range_m: PosFloat = 3.0
+    # the body (vehicle.body_radius_m, 0.17 m) plus what the autopilot's tracking
+    # error takes of the margin beside an obstacle
+    radius_m: PosFloat = 0.25
 
 
 class ApfConfig(_Model):

@@ -7,8 +7,7 @@ outside the field of view now, and a rollout that turns or slides toward it is F
 in the current image while the body sweeps through it. The thesis flies only what the
 current frame shows; this memory keeps the returns of the last ``keep_s`` seconds of
 frames that were planned with, one point per ``voxel_m`` cube, in F_W, and a rollout
-sample nearer than the shield's inscribed half-size (``min(psi_y, psi_z)``) to any of
-them is a collision (see :func:`app.planning.patches.check_rollouts`).
+sample nearer than ``radius_m`` to any of them is a collision (see :func:`app.planning.patches.check_rollouts`).
 
 A memory is a value: :meth:`PointMemory.add` returns a new one, so the planner's
 step stays pure. Poses are the frames' own (the vehicle's estimate at capture): on a
@@ -18,7 +17,7 @@ real vehicle the memory is as good as the estimate's drift over ``keep_s``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -50,6 +49,8 @@ class PointMemory:
         depth is one point, on its centre pixel's ray.
     max_range_m : float
         Returns farther than this (optical depth) are not kept, metres.
+    radius_m : float
+        A trajectory sample nearer than this to a kept point is a collision, metres.
     points_W : (N, 3) ndarray
     stamps_s : (N,) ndarray
     """
@@ -58,12 +59,13 @@ class PointMemory:
     voxel_m: float = 0.1
     columns: int = 80
     max_range_m: float = 3.0
+    radius_m: float = 0.25
     points_W: NDArray[np.float64] = field(default_factory=lambda: np.empty((0, 3)))
     stamps_s: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
 
     def __post_init__(self) -> None:
-        if not (self.keep_s > 0 and self.voxel_m > 0 and self.columns >= 1 and self.max_range_m > 0):
-            raise PerceptionError("point memory needs keep_s, voxel_m, max_range_m > 0 and columns >= 1")
+        if not (self.keep_s > 0 and self.voxel_m > 0 and self.columns >= 1 and self.max_range_m > 0 and self.radius_m > 0):
+            raise PerceptionError("point memory needs keep_s, voxel_m, max_range_m, radius_m > 0 and columns >= 1")
 
     def __len__(self) -> int:
         return int(self.points_W.shape[0])
@@ -102,14 +104,14 @@ class PointMemory:
         pts = np.concatenate([new, self.points_W[young]])
         stamps = np.concatenate([np.full(new.shape[0], t), self.stamps_s[young]])
         if pts.shape[0] == 0:
-            return PointMemory(self.keep_s, self.voxel_m, self.columns, self.max_range_m)
+            return replace(self, points_W=np.empty((0, 3)), stamps_s=np.empty(0))
         k = np.floor(pts / self.voxel_m).astype(np.int64) + _OFFSET
         if int(k.min()) < 0 or int(k.max()) >= (1 << _BITS):
             raise PerceptionError("point memory: a return lies too far from the origin to index")
         key = (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
         # the first of each voxel: the new frame's points come first, so the newest stays
         _, first = np.unique(key, return_index=True)
-        return PointMemory(self.keep_s, self.voxel_m, self.columns, self.max_range_m, pts[first], stamps[first])
+        return replace(self, points_W=pts[first], stamps_s=stamps[first])
 
     @cached_property
     def _tree(self) -> cKDTree:

@@ -84,6 +84,7 @@ from app.planning.patches import (
     retrace,
     stop_along,
     turn_in_place,
+    untangle,
 )
 from app.planning.protocol import (
     CollisionPredicted,
@@ -110,6 +111,8 @@ _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
 # how many of its points are kept (20 m of path)
 _TRAIL_STEP_M = 0.1
 _TRAIL_POINTS = 200
+# a back-out skips a loop of the trail where it comes back within this of itself
+_TRAIL_LOOP_M = 1.5 * _TRAIL_STEP_M
 # a yaw-scan heading closer than this to the current one is skipped, radians, and
 # how long a scan holds its end heading before the next plan, seconds
 _SCAN_SKIP_RAD = math.radians(10.0)
@@ -424,7 +427,7 @@ class HybridPlanner:
             return self._stuck_check(state, now, None, events)
         mcfg = self.cfg.point_memory
         if mcfg.enabled:
-            seen = state.seen or PointMemory(mcfg.keep_s, mcfg.voxel_m, mcfg.columns, mcfg.max_range_m)
+            seen = state.seen or PointMemory(mcfg.keep_s, mcfg.voxel_m, mcfg.columns, mcfg.max_range_m, mcfg.radius_m)
             state = replace(state, seen=seen.add(frame))
 
         # f: the active law's rollout; from ESCAPE, the GOAL rollout first (its guard)
@@ -675,7 +678,11 @@ class HybridPlanner:
         itself (every sideways shield is OUT_OF_VIEW) nor past them: the search fails
         frame after frame on the same view. The trail behind was checked FREE when it
         was planned, so it is flown again backwards, at rest to rest, and the next
-        search sees the pocket from further back, wider. The escape point held, whose
+        search sees the pocket from further back, wider. Its loops (where it went on
+        and came back, as after an earlier back-out) are cut out (:func:`untangle`),
+        its sharp corners are flown from rest to rest (:func:`retrace`), and it ends
+        before the first vertex that comes nearer a remembered point than the
+        memory's radius (and than the vehicle is now). The escape point held, whose
         way was blocked, is remembered as a dead end; the trail is consumed, so
         repeated back-outs go further back until it is used up. None when less than
         one trail step is left, or after ``escape.backout_max`` back-outs.
@@ -684,14 +691,25 @@ class HybridPlanner:
         if trail.shape[0] < 2 or state.backouts >= self.cfg.escape.backout_max:
             return None
         i_near = int(np.argmin(np.einsum("ij,ij->i", trail - p0_W, trail - p0_W)))
-        back = trail[i_near::-1]
-        seg = np.linalg.norm(np.diff(np.vstack([p0_W, back]), axis=0), axis=1)
-        reach = np.cumsum(seg)
-        n_back = int(np.searchsorted(reach, self.cfg.escape.backout_m)) + 1
-        n_back = min(n_back, back.shape[0])
-        if reach[n_back - 1] < _TRAIL_STEP_M:
+        # path vertex q >= 1 is trail point i_near - (q - 1); its loops (the trail
+        # went on and came back) are cut, so no stretch of it is flown twice, and
+        # it is flown up to backout_m
+        full = np.vstack([p0_W, trail[i_near::-1]])
+        q = untangle(full, _TRAIL_LOOP_M)
+        reach = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(full[q], axis=0), axis=1))])
+        q = q[: min(int(np.searchsorted(reach, self.cfg.escape.backout_m)) + 1, len(q))]
+        if state.seen is not None and len(state.seen):
+            # the trail was checked against the frames it was planned with; what has
+            # been seen since (an obstacle it passes close by) ends the back-out short
+            r = state.seen.radius_m
+            d = state.seen.distance(full[q], r)
+            hit = np.flatnonzero(d[1:] < min(r, float(d[0]))) + 1
+            if hit.size:
+                q = q[: int(hit[0])]
+        path = full[q]
+        length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))) if len(q) > 1 else 0.0
+        if length < _TRAIL_STEP_M:
             return None
-        path = np.vstack([p0_W, back[:n_back]])
         patch = retrace(
             path,
             t0_s,
@@ -703,9 +721,9 @@ class HybridPlanner:
         memory = self._recall(state, now)
         if state.mode is Mode.ESCAPE:
             memory = memory + ((now, state.reference_W.copy()),)
-        events.append(BackedOut(now, state.mode, path[-1].copy(), float(reach[n_back - 1])))
+        events.append(BackedOut(now, state.mode, path[-1].copy(), length))
         # the trail up to the back-out's end stays (a further back-out continues it)
-        new_trail = trail[: i_near - n_back + 2]
+        new_trail = trail[: i_near - int(q[-1]) + 2]
         # going back is the way on: the progress clock restarts from the retrace's end
         # (at most backout_max times, so a pocket cannot be re-entered forever)
         state = replace(

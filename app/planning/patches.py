@@ -52,6 +52,7 @@ __all__ = [
     "retrace",
     "stop_along",
     "turn_in_place",
+    "untangle",
 ]
 
 
@@ -364,8 +365,8 @@ def check_rollout(
 
     With a point ``memory`` (:class:`app.perception.memory.PointMemory`), every
     sample, the near field included, is also checked against the returns of recent
-    frames: one nearer than the shield's inscribed half-size ``min(psi_y, psi_z)``
-    to a remembered return, and nearer to it than the rollout's start is, is a
+    frames: one nearer than the memory's ``radius_m`` to a remembered return, and
+    nearer to it than the rollout's start is, is a
     COLLISION (a rollout that starts close to an obstacle may still move away).
 
     Parameters
@@ -386,7 +387,7 @@ def check_rollouts(
         return []
     p_all = np.concatenate([r.p_W for r in rollouts])
     states_all = checker.check(frame, p_all)
-    r_mem = min(checker.shield.psi_y_m, checker.shield.psi_z_m)
+    r_mem = memory.radius_m if memory is not None else 0.0
     d_mem = memory.distance(p_all, r_mem) if memory is not None else None
     near_field_m = near_field_depth_m(frame.camera, checker.shield, frame.R_WB)
     sh = checker.shield
@@ -452,13 +453,23 @@ def _on_polyline(
 
 
 def retrace(
-    path_W: ArrayLike, t0_s: float, t_s_s: float, v_max_m_s: float, a_max_m_s2: float, yaw_rad: float
+    path_W: ArrayLike,
+    t0_s: float,
+    t_s_s: float,
+    v_max_m_s: float,
+    a_max_m_s2: float,
+    yaw_rad: float,
+    corner_deg: float = 30.0,
 ) -> Trajectory:
-    """A rest-to-rest trajectory along a polyline, at a trapezoidal speed profile.
+    """A rest-to-rest trajectory along a polyline, at trapezoidal speed profiles.
 
     Used to back out along the path already flown (every vertex was on a patch that
     was collision-checked when it was planned), where a straight-line law could cut
-    a corner into an obstacle the camera no longer sees.
+    a corner into an obstacle the camera no longer sees. The polyline is cut at every
+    vertex where it turns by more than ``corner_deg``, and each piece is flown rest
+    to rest: a trail turns that sharply only where the vehicle stopped and set off
+    another way, and flown at speed such a corner (a reversal at worst) is overshot
+    by the autopilot, off the path that was checked.
 
     Parameters
     ----------
@@ -472,22 +483,53 @@ def retrace(
         Cruise speed along the path (m/s) and the acceleration of the ramps (m/s^2).
     yaw_rad : float
         Heading of every sample in F_W.
+    corner_deg : float
+        Turns sharper than this, degrees, are flown from rest to rest.
 
     Returns
     -------
     Trajectory
         Samples at ``t0 + k T_s``, k >= 1, ending at the last vertex at rest; the
-        acceleration is the along-path one (the turns at vertices are not
-        fed forward: the speeds are low).
+        acceleration is the along-path one (the gentle turns left are not fed
+        forward: the speeds are low).
     """
     P = np.asarray(path_W, dtype=float)
     if P.ndim != 2 or P.shape[0] < 2 or P.shape[1] != 3 or not np.isfinite(P).all():
         raise PlanningError(f"path_W must be a finite (M >= 2, 3) array, got shape {P.shape}")
     if not (v_max_m_s > 0 and a_max_m_s2 > 0 and t_s_s > 0 and math.isfinite(t0_s)):
         raise PlanningError("retrace needs v_max, a_max, T_s > 0 and a finite t0")
+    if not 0.0 < corner_deg <= 180.0:
+        raise PlanningError(f"corner_deg must be in (0, 180], got {corner_deg!r}")
     geo = _polyline(P)
     if geo is None:
         raise PlanningError("path_W has no length")
+    u, _, vert = geo
+    # the vertices where consecutive segments turn by more than corner_deg
+    cos_turn = np.einsum("ij,ij->i", u[:-1], u[1:])
+    cuts = vert[1:][cos_turn < math.cos(math.radians(corner_deg))]
+    bounds = [0, *cuts.tolist(), P.shape[0] - 1]
+    parts: list[tuple[NDArray[np.float64], ...]] = []
+    k0 = 0  # samples flown before the piece
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        piece = P[a : b + 1]
+        g = _polyline(piece)
+        if g is None:
+            continue
+        t, p, v, acc = _trapezoid(piece, g, t_s_s, v_max_m_s, a_max_m_s2)
+        parts.append((t + k0 * t_s_s, p, v, acc))
+        k0 += len(t)
+    t, p, v, acc = (np.concatenate(x) for x in zip(*parts))
+    return Trajectory(t0_s + t, p, v, acc, np.full(len(t), float(yaw_rad)))
+
+
+def _trapezoid(
+    P: NDArray[np.float64],
+    geo: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]],
+    t_s_s: float,
+    v_max_m_s: float,
+    a_max_m_s2: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(t from the start, p, v, a) at k T_s, k >= 1, rest to rest along one polyline."""
     u = geo[0]
     length = float(geo[1][-1])
     # trapezoid (a triangle when the path is too short to reach v_max)
@@ -495,8 +537,8 @@ def retrace(
     t_ramp = v_top / a_max_m_s2
     t_total = 2.0 * t_ramp + (length - v_top * t_ramp) / v_top
     n = max(1, int(math.ceil(t_total / t_s_s - 1e-9)))
-    t = t_s_s * np.arange(1, n + 1)
-    t = np.minimum(t, t_total)
+    t_grid = t_s_s * np.arange(1, n + 1)
+    t = np.minimum(t_grid, t_total)
     s = np.where(
         t < t_ramp,
         0.5 * a_max_m_s2 * t**2,
@@ -510,7 +552,42 @@ def retrace(
     s_ddot = np.where(t < t_ramp, a_max_m_s2, np.where(t < t_total - t_ramp, 0.0, -a_max_m_s2))
     s_ddot[-1] = 0.0
     k, p = _on_polyline(P, geo, np.clip(s, 0.0, length))
-    return Trajectory(t0_s + t, p, u[k] * s_dot[:, None], u[k] * s_ddot[:, None], np.full(n, float(yaw_rad)))
+    return t_grid, p, u[k] * s_dot[:, None], u[k] * s_ddot[:, None]
+
+
+def untangle(path_W: ArrayLike, radius_m: float) -> NDArray[np.intp]:
+    """The vertices of a polyline that remain when its loops are cut out.
+
+    From each vertex the path goes on to the last later vertex within ``radius_m``
+    of it, so a stretch that leaves a place and comes back to it (a trail that went
+    forward and backed out again, or overshot a stop and returned) is skipped. The
+    chords this adds are at most ``radius_m`` long, between vertices of the path.
+
+    Parameters
+    ----------
+    path_W : (M, 3) array_like
+        Vertices in F_W, metres (M >= 1).
+    radius_m : float
+        How close a later vertex must come to close a loop, metres (> 0).
+
+    Returns
+    -------
+    (K,) ndarray of int
+        Indices of the kept vertices, increasing; the first and the last are kept.
+    """
+    P = np.asarray(path_W, dtype=float)
+    if P.ndim != 2 or P.shape[0] < 1 or P.shape[1] != 3 or not np.isfinite(P).all():
+        raise PlanningError(f"path_W must be a finite (M >= 1, 3) array, got shape {P.shape}")
+    if not radius_m > 0:
+        raise PlanningError(f"radius_m must be > 0, got {radius_m!r}")
+    keep = [0]
+    i, n = 0, P.shape[0]
+    while i < n - 1:
+        d2 = np.einsum("ij,ij->i", P[i + 1 :] - P[i], P[i + 1 :] - P[i])
+        near = np.flatnonzero(d2 <= radius_m * radius_m)
+        i = i + 1 + (int(near[-1]) if near.size else 0)
+        keep.append(i)
+    return np.array(keep, dtype=np.intp)
 
 
 def _s_curve(v0: float, a0: float, t_s_s: float, a_lim: float, j: float) -> tuple[list[float], list[float], list[float]]:

@@ -307,6 +307,53 @@ def test_blocked_at_rest_backs_out_along_the_flown_path() -> None:
     assert st.outcome is Outcome.RUNNING and st.mode is Mode.GOAL
 
 
+def _blocked_back_out(trail_W, seen=None):
+    """The back-out of a planner at rest at the trail's end, a wall 0.9 m ahead."""
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    trail = np.asarray(trail_W, float)
+    st = replace(st, trail_W=trail, last_ok_s=-2.0 * CFG.escape.backout_after_s, seen=seen)
+    p_end = trail[-1]
+    st, patch, events = pl.step(st, _vs(0.0, p_end), _render(p_end, wall_x=p_end[0] + 0.9), None)
+    backed = [e for e in events if isinstance(e, BackedOut)]
+    assert patch is not None and len(backed) == 1
+    return patch, backed[0], st
+
+
+def test_a_back_out_skips_the_loop_of_a_trail_that_went_on_and_came_back() -> None:
+    # out to x = 1 m, back to 0.6 m 5 cm aside, then 0.5 m off to the side: a trail
+    # left by an earlier advance that was backed out of
+    out = [[0.1 * k, 0.0, 1.5] for k in range(11)]
+    back = [[1.0 - 0.1 * k, 0.05, 1.5] for k in range(1, 5)]
+    side = [[0.6, 0.05 + 0.1 * k, 1.5] for k in range(1, 6)]
+    patch, backed, st = _blocked_back_out(out + back + side)
+    # the excursion to x = 1 m is not flown again
+    assert patch.p_W[:, 0].max() <= 0.6 + 0.15 + 1e-9
+    # no corner sharper than 30 degrees is flown at speed: the velocity never jumps
+    # by more than such a turn at the back-out speed would make it
+    dv = np.linalg.norm(np.diff(patch.v_W, axis=0), axis=1)
+    assert dv.max() <= 2.0 * CFG.escape.backout_speed_m_s * np.sin(np.radians(15.0)) + 1e-9
+    np.testing.assert_allclose(patch.p_W[-1], out[0], atol=1e-9)
+    assert 0.5 < backed.length_m < CFG.escape.backout_m
+
+
+def test_a_back_out_ends_before_a_remembered_obstacle_beside_the_trail() -> None:
+    from app.perception.memory import PointMemory
+
+    trail = [[0.1 * k, 0.0, 1.5] for k in range(11)]
+    # seen 0.2 m beside the trail at x = 0.4 m, after the trail was planned
+    seen = PointMemory(points_W=np.array([[0.4, 0.2, 1.5]]), stamps_s=np.array([0.0]))
+    patch, backed, _ = _blocked_back_out(trail, seen)
+    # (0.5, 0) is 0.22 m from it, nearer than the memory's 0.25 m: the back-out ends at 0.6 m
+    np.testing.assert_allclose(patch.p_W[-1], [0.6, 0.0, 1.5], atol=1e-9)
+    np.testing.assert_allclose(patch.v_W[-1], 0.0, atol=1e-9)
+    assert backed.length_m == pytest.approx(0.4, abs=1e-9)
+    assert np.linalg.norm(patch.p_W - [0.4, 0.2, 1.5], axis=1).min() >= 0.25
+    # without the memory it goes all the way back
+    patch2, _, _ = _blocked_back_out(trail)
+    np.testing.assert_allclose(patch2.p_W[-1], trail[0], atol=1e-9)
+
+
 def test_the_thesis_preset_never_backs_out() -> None:
     pl = _planner(THESIS)
     st = pl.initial_state(_vs(0.0), GOAL)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -160,9 +162,69 @@ def test_retrace_follows_the_polyline_rest_to_rest_within_the_limits() -> None:
     assert np.all(on_first | on_second)
     assert np.linalg.norm(tr.v_W, axis=1).max() <= 0.6 + 1e-9
     assert np.abs(np.diff(np.linalg.norm(tr.v_W, axis=1))).max() <= 1.0 * 0.02 + 1e-9
-    # 1.5 m at 0.6 m/s with 0.6 s ramps: 1.5 / 0.6 + 0.6 = 3.1 s
-    assert len(tr) == 155
+    # the 90 degree corner is flown from rest to rest: 1 m at 0.6 m/s with 0.6 s
+    # ramps takes 1 / 0.6 + 0.6 = 2.27 s (114 samples), then 0.5 m 1.43 s (72)
+    assert len(tr) == 114 + 72
+    np.testing.assert_allclose(tr.p_W[113], path[1], atol=1e-12)
+    np.testing.assert_allclose(tr.v_W[113], 0.0, atol=1e-12)
     np.testing.assert_array_equal(tr.yaw_rad, 0.25)
+
+
+def test_retrace_flies_through_a_gentle_turn_and_stops_at_a_reversal() -> None:
+    from app.planning.patches import retrace
+
+    # a 10 degree turn is flown at speed: one trapezoid over the 2 m
+    bend = math.radians(10.0)
+    path = np.array([[0.0, 0.0, 1.5], [1.0, 0.0, 1.5], [1.0 + math.cos(bend), math.sin(bend), 1.5]])
+    tr = retrace(path, 0.0, 0.02, 0.6, 1.0, 0.0)
+    assert len(tr) == math.ceil((2.0 / 0.6 + 0.6) / 0.02 - 1e-9)
+    # at cruise speed between the ramps (0.6 s each, 30 samples), corner included
+    np.testing.assert_allclose(np.linalg.norm(tr.v_W[31:-31], axis=1), 0.6, atol=1e-9)
+    # a hairpin (out and back along the same line) stops at its tip and never
+    # runs past it: the autopilot is never asked to reverse at speed
+    hairpin = np.array([[0.0, 0.0, 1.5], [1.0, 0.0, 1.5], [0.0, 0.2, 1.5]])
+    tr = retrace(hairpin, 0.0, 0.02, 0.6, 1.0, 0.0)
+    assert tr.p_W[:, 0].max() <= 1.0 + 1e-12
+    tip = int(np.argmax(tr.p_W[:, 0]))
+    np.testing.assert_allclose(tr.v_W[tip], 0.0, atol=1e-12)
+    assert np.abs(np.diff(tr.v_W, axis=0)).max() <= 1.0 * 0.02 + 1e-9
+
+
+def test_retrace_refuses_a_bad_corner_angle() -> None:
+    from app.errors import PlanningError
+    from app.planning.patches import retrace
+
+    with pytest.raises(PlanningError, match="corner_deg"):
+        retrace([[0.0, 0.0, 1.5], [1.0, 0.0, 1.5]], 0.0, 0.02, 0.6, 1.0, 0.0, corner_deg=0.0)
+
+
+def test_untangle_cuts_the_loop_of_a_trail_that_went_on_and_came_back() -> None:
+    from app.planning.patches import untangle
+
+    # out along x to 1 m at 0.1 m spacing, back to 0.5 m 0.05 m aside, then off in y
+    out = np.array([[0.1 * k, 0.0, 1.5] for k in range(11)])
+    back = np.array([[1.0 - 0.1 * k, 0.05, 1.5] for k in range(1, 6)])
+    off = np.array([[0.5, 0.05 + 0.1 * k, 1.5] for k in range(1, 6)])
+    P = np.vstack([out, back, off])
+    q = untangle(P, 0.15)
+    assert q[0] == 0 and q[-1] == len(P) - 1
+    assert np.all(np.diff(q) > 0)
+    kept = P[q]
+    # the excursion past x = 0.6 is gone, and no chord is longer than the radius
+    assert kept[:, 0].max() <= 0.6 + 1e-9
+    assert np.linalg.norm(np.diff(kept, axis=0), axis=1).max() <= 0.15 + 1e-9
+    # a straight trail keeps its vertices at the trail step
+    np.testing.assert_array_equal(untangle(out, 0.15), np.arange(11))
+
+
+def test_untangle_refuses_bad_input() -> None:
+    from app.errors import PlanningError
+    from app.planning.patches import untangle
+
+    with pytest.raises(PlanningError, match="radius_m"):
+        untangle([[0.0, 0.0, 0.0]], 0.0)
+    with pytest.raises(PlanningError, match="path_W"):
+        untangle([[0.0, np.nan, 0.0]], 0.1)
 
 
 def test_retrace_refuses_a_path_without_length() -> None:
