@@ -204,12 +204,13 @@ class EscapeConfig(_Model):
 
     The defaults are the extended search that crosses dense fields (8 directions,
     several planes, candidates ranked toward the goal line, a memory of escape points
-    that failed, ESCAPE left as soon as the path to the goal is free). The thesis's
-    own search is the preset :meth:`thesis`; in a mission YAML::
+    that failed, ESCAPE left as soon as the path to the goal is free, back-outs along
+    the flown path, and the heading as part of the plan). The thesis's own search is
+    the preset :meth:`thesis`; in a mission YAML::
 
         planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
                            margin_steps: 0, margin_planes: 0, exit_when_goal_free: false,
-                           backout_m: 0.0}}
+                           backout_m: 0.0, yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0}}
     """
 
     directions: Literal[4, 8] = 8
@@ -251,15 +252,15 @@ class EscapeConfig(_Model):
     backout_max: Annotated[int, Field(ge=0, le=50)] = 6
     # heading as part of the plan: each sample's yaw turns toward its horizontal
     # velocity when faster than yaw_follow_speed_m_s, at most yaw_rate_max_deg_s, and
-    # holds below it (0 m/s: fixed heading, the thesis). The shield then faces the
-    # capture heading (ShieldFacing.HEADING, set by the planner).
-    yaw_follow_speed_m_s: NonNegFloat = 0.0
+    # holds below it (0 m/s: a fixed heading, the thesis's). The shield then faces
+    # the capture heading (ShieldFacing.HEADING, set by the planner).
+    yaw_follow_speed_m_s: NonNegFloat = 0.3
     yaw_rate_max_deg_s: Annotated[float, Field(gt=0.0, le=360.0)] = 90.0
     # no admissible patch at rest for backout_after_s (and slower than a quarter of
     # stop_speed_m_s): turn in place to the goal heading, then to it +-yaw_scan_deg
     # (degrees, the goal line's side first), and search from each view before
     # backing out (0: no scan, the thesis)
-    yaw_scan_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 0.0
+    yaw_scan_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 75.0
 
     @classmethod
     def thesis(cls) -> "EscapeConfig":

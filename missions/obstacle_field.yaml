@@ -7,9 +7,15 @@
 # and back to GOAL as soon as the checked GOAL rollout is free (or at the escape
 # point at rest). The default escape search (8 directions, 4 planes, ranked toward
 # the goal line, with margins and a memory of dead ends) crosses this field; the
-# thesis's 4-direction search gets stuck in it (Fig. 5.13). To fly the thesis's:
+# thesis's 4-direction search gets stuck in it (Fig. 5.13). The heading is part of
+# the plan: the camera turns toward the direction of travel (above 0.3 m/s, at most
+# 90 deg/s) and, blocked at rest, turns in place to look beside the vehicle before
+# it backs out along the path it came (missions/obstacle_field_fixed_heading.yaml
+# keeps the camera facing +x). To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
-#                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0}}
+#                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0,
+#                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0},
+#            point_memory: {enabled: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml
 #   depthpilot run missions/obstacle_field.yaml

@@ -33,11 +33,11 @@
 With ``EscapeConfig.thesis()`` every extension is off and the automaton is the
 thesis's.
 
-Heading (an extension, off by default): with ``escape.yaw_follow_speed_m_s`` > 0 each
-patch sample's yaw follows its horizontal velocity, rate-limited, and holds at rest;
-with ``escape.yaw_scan_deg`` > 0 a vehicle blocked at rest turns in place (event
-:class:`YawScan`) and searches escape points around the last colliding point from
-the new view. The body is a sphere for the collision model, so the yaw never changes
+Heading (an extension, on by default, off in the thesis preset): with
+``escape.yaw_follow_speed_m_s`` > 0 each patch sample's yaw follows its horizontal
+velocity, rate-limited, and holds at rest; with ``escape.yaw_scan_deg`` > 0 a
+vehicle blocked at rest turns in place (event :class:`YawScan`) and searches escape
+points around the last colliding point from the new view. The body is a sphere for the collision model, so the yaw never changes
 the space a checked trajectory occupies; it moves the camera, and the check then
 uses the shield facing the capture heading.
 
@@ -117,8 +117,11 @@ _TRAIL_LOOP_M = 1.5 * _TRAIL_STEP_M
 # how long a scan holds its end heading before the next plan, seconds
 _SCAN_SKIP_RAD = math.radians(10.0)
 _SCAN_SETTLE_S = 0.3
-# a yaw scan starts only below this fraction of stop_speed_m_s
+# a yaw scan starts only below this fraction of stop_speed_m_s; a vehicle at rest
+# that has not settled that far is waited for (instead of backing out) until this
+# many backout_after_s have passed without an admissible patch
 _SCAN_REST_FRACTION = 0.25
+_SCAN_WAIT_FACTOR = 3.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -525,24 +528,30 @@ class HybridPlanner:
         heading is skipped. The forward camera then sees beside the vehicle, and the
         next step searches again from the last collision point in that view.
         """
-        ecfg = self.cfg.escape
-        d_goal = state.goal.p_W - p0_W
-        g = math.atan2(float(d_goal[1]), float(d_goal[0]))
-        side = 1.0 if float(d_goal[1]) >= 0.0 else -1.0
-        x = math.radians(ecfg.yaw_scan_deg)
-        targets = (g, g + side * x, g - side * x)
-        k = state.scans
-        while k < len(targets) and abs(math.atan2(math.sin(targets[k] - yaw0_rad), math.cos(targets[k] - yaw0_rad))) < _SCAN_SKIP_RAD:
-            k += 1
-        if k >= len(targets):
+        nxt = self._next_scan(state, p0_W, yaw0_rad)
+        if nxt is None:
             return None
-        target = targets[k]
+        k, target = nxt
         patch = turn_in_place(p0_W, t0_s, self.cfg.t_s_s, yaw0_rad, target, self.yaw_rate_rad_s, _SCAN_SETTLE_S)
         events.append(YawScan(now, state.mode, yaw0_rad, float(patch.yaw_rad[-1])))
         # the turn is the way on: the progress clock restarts at its end (at most three
         # headings per place, reset by progress or a back-out)
         state = replace(state, last_ok_s=now, tail=None, stop=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
         return state, patch
+
+    def _next_scan(
+        self, state: HybridState, p0_W: NDArray[np.float64], yaw0_rad: float
+    ) -> tuple[int, float] | None:
+        """(index, heading) of the scan's next heading (see :meth:`_scan`), or None when used up."""
+        d_goal = state.goal.p_W - p0_W
+        g = math.atan2(float(d_goal[1]), float(d_goal[0]))
+        side = 1.0 if float(d_goal[1]) >= 0.0 else -1.0
+        x = math.radians(self.cfg.escape.yaw_scan_deg)
+        targets = (g, g + side * x, g - side * x)
+        k = state.scans
+        while k < len(targets) and abs(math.atan2(math.sin(targets[k] - yaw0_rad), math.cos(targets[k] - yaw0_rad))) < _SCAN_SKIP_RAD:
+            k += 1
+        return (k, targets[k]) if k < len(targets) else None
 
     def _recall(self, state: HybridState, now: float) -> tuple[tuple[float, NDArray[np.float64]], ...]:
         """The remembered dead-end escape points younger than ``escape.memory_s``."""
@@ -632,7 +641,9 @@ class HybridPlanner:
         predicted collision the stop starts at once. The next cycles plan from the
         stop as it is flown. When nothing has been admissible for
         ``escape.backout_after_s`` and the vehicle is at rest, yaw-scan or back out
-        (:meth:`_scan`, :meth:`_backout`). Otherwise nothing: the queue flies on, and
+        (:meth:`_scan`, :meth:`_backout`); while a heading of the scan is left, a
+        vehicle still creeping is waited for (up to three times as long) before it
+        backs out. Otherwise nothing: the queue flies on, and
         the streamer brakes to a hold where it runs dry.
         """
         tail = state.tail
@@ -653,10 +664,19 @@ class HybridPlanner:
         # speed (the autopilot's velocity integrator winds up in flight) drifts on
         # while it turns, toward the obstacle it stopped in front of
         settled = resting and v_veh_W is not None and float(np.linalg.norm(v_veh_W)) <= _SCAN_REST_FRACTION * self.cfg.stop_speed_m_s
-        if settled and ecfg.yaw_scan_deg > 0.0 and p0_W is not None and yaw0_rad is not None:
-            scanned = self._scan(state, now, t0_s, p0_W, yaw0_rad, events)
-            if scanned is not None:
-                return self._stuck_check(scanned[0], now, scanned[1], events)
+        if resting and ecfg.yaw_scan_deg > 0.0 and p0_W is not None and yaw0_rad is not None:
+            if settled:
+                scanned = self._scan(state, now, t0_s, p0_W, yaw0_rad, events)
+                if scanned is not None:
+                    return self._stuck_check(scanned[0], now, scanned[1], events)
+            elif (
+                now - state.last_ok_s < _SCAN_WAIT_FACTOR * ecfg.backout_after_s
+                and self._next_scan(state, p0_W, yaw0_rad) is not None
+            ):
+                # a heading is left to look from: wait for the vehicle to settle
+                # rather than back out (a back-out keeps the heading it starts with,
+                # and from a heading away from the goal every way on leaves the view)
+                return self._stuck_check(state, now, None, events)
         if resting and ecfg.backout_m > 0.0 and p0_W is not None:
             backed = self._backout(state, now, t0_s, p0_W, events, yaw0_rad)
             if backed is not None:

@@ -522,11 +522,12 @@ def fly_lockstep(
     track_n = 0
     track_max = 0.0
     eps = 0.5 * dt
+    arrived = False  # the planner reached the goal: the queue (checked) is flown out
     wall0 = time.perf_counter()
     try:
         while veh.t_s - t0 < limit_s - eps:
             now = veh.t_s
-            if now >= next_frame_t - eps:
+            if now >= next_frame_t - eps and not arrived:
                 # a depth frame at the camera rate, and one planning cycle on it
                 next_frame_t += frame_period_s
                 vs = veh.state
@@ -548,8 +549,10 @@ def fly_lockstep(
                         queue.append(patch.sample(i))
                         send_a.append(a_send[i])
                 if pstate.outcome is Outcome.SUCCESS:
+                    # the planned state is at the goal; the vehicle gets there when
+                    # the queue has been flown (collisions on the way still count)
                     outcome = FlightOutcome.SUCCESS
-                    break
+                    arrived = True
                 if pstate.outcome is Outcome.STUCK:
                     outcome = FlightOutcome.STUCK
                     break
@@ -582,6 +585,8 @@ def fly_lockstep(
                     if stop_on_collision:
                         outcome = FlightOutcome.COLLISION
                         break
+                if arrived and not queue:
+                    break
             t_next = min(next_frame_t, next_tick_t, t0 + limit_s)
             veh.step(max(dt, round((t_next - veh.t_s) / dt) * dt))
     except SimDivergedError:

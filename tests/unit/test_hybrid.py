@@ -30,7 +30,10 @@ from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
 
 CAMERA = CameraModel.from_config(CameraConfig(width_px=320, height_px=180))
-CFG = PlannerConfig()
+# the automaton at a fixed heading (the camera faces +x): the heading section below
+# tests the default, which turns the camera
+FIXED = EscapeConfig(yaw_follow_speed_m_s=0.0, yaw_scan_deg=0.0)
+CFG = PlannerConfig(escape=FIXED)
 # the thesis's automaton: ESCAPE is left only at the escape point at rest
 THESIS = PlannerConfig(escape=EscapeConfig.thesis())
 GOAL = Goal(12.0, 0.0, 1.5)
@@ -370,7 +373,12 @@ def test_the_thesis_preset_never_backs_out() -> None:
 
 # ---------------------------------------------------------------- heading as part of the plan
 
-YAWING = PlannerConfig(escape=EscapeConfig(yaw_follow_speed_m_s=0.3, yaw_rate_max_deg_s=90.0, yaw_scan_deg=75.0))
+YAWING = PlannerConfig()  # the default: yaw follows the velocity, a scan at rest
+
+
+def test_the_default_planner_turns_the_camera() -> None:
+    e = YAWING.escape
+    assert (e.yaw_follow_speed_m_s, e.yaw_rate_max_deg_s, e.yaw_scan_deg) == (0.3, 90.0, 75.0)
 
 
 def test_a_yawing_planner_checks_with_the_shield_facing_the_camera() -> None:
@@ -407,14 +415,22 @@ def test_blocked_at_rest_a_yawing_planner_turns_in_place_before_backing_out() ->
     np.testing.assert_allclose(patch.p_W, np.tile(p_end, (len(patch), 1)))
     assert not patch.v_W.any() and patch.yaw_rad[-1] == pytest.approx(np.radians(75.0))
     assert st.scans == 2 and st.outcome is Outcome.RUNNING
-    # still moving faster than a quarter of the stop speed: no turn yet
-    st2, patch2, events2 = pl.step(replace(st, last_ok_s=0.0), _vs(t + 2.0, p_end, (0.1, 0, 0)), wall, None)
-    assert not any(isinstance(e, YawScan) for e in events2)
+    # still moving faster than a quarter of the stop speed: no turn yet, and no
+    # back-out either while a heading is left to look from (for up to three times
+    # backout_after_s without an admissible patch) ...
+    after = CFG.escape.backout_after_s
+    creeping = (0.1, 0, 0)
+    st2, patch2, events2 = pl.step(replace(st, last_ok_s=t), _vs(t + 2.0 * after, p_end, creeping), wall, None)
+    assert patch2 is None
+    assert not any(isinstance(e, (YawScan, BackedOut)) for e in events2)
+    # ... then it backs out
+    st3, patch3, events3 = pl.step(replace(st, last_ok_s=t), _vs(t + 3.5 * after, p_end, creeping), wall, None)
+    assert patch3 is not None and any(isinstance(e, BackedOut) for e in events3)
 
 
 def test_a_plan_with_no_successor_ends_in_a_stop_on_the_checked_tail_and_replans_from_it() -> None:
     # without the point memory, so that the wall can go away (a door that opens)
-    pl = _planner(PlannerConfig(point_memory=PointMemoryConfig(enabled=False)))
+    pl = _planner(PlannerConfig(escape=FIXED, point_memory=PointMemoryConfig(enabled=False)))
     T = CFG.t_s_s
     st = pl.initial_state(_vs(0.0), GOAL)
     p0, v0 = np.array([1.0, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
@@ -463,6 +479,6 @@ def test_an_obstacle_seen_before_blocks_the_way_after_it_left_the_view() -> None
     v = check_rollout(pl.checker, blank, r, st1.seen)
     assert v.state is CollisionState.COLLISION and v.remembered
     # off: the thesis's check of the current frame alone
-    off = _planner(PlannerConfig(point_memory=PointMemoryConfig(enabled=False)))
+    off = _planner(PlannerConfig(escape=FIXED, point_memory=PointMemoryConfig(enabled=False)))
     st_off, _, _ = off.step(off.initial_state(_vs(0.0), GOAL), _vs(1.0, p0, v0), _render(p0, boxes=[box]), _qe(1.2, p0, v0))
     assert st_off.seen is None

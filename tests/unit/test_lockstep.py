@@ -137,8 +137,10 @@ def test_straight_flight_in_an_empty_world_reaches_the_goal() -> None:
     res = fly_lockstep(_mission(), planner, camera_scale=0.25)
     assert res.outcome is FlightOutcome.SUCCESS
     assert res.collisions == 0 and res.mode_switches == 1
-    assert res.final_p_W[0] == pytest.approx(4.7, abs=0.3)
-    assert 4.0 < res.path_length_m < 6.0
+    # success is declared at x = 4.7 m, then what was queued (at most a 0.3 s lead and
+    # a 0.5 s patch at 1 m/s) is flown out, and the brake from its end
+    assert 4.7 <= res.final_p_W[0] <= 4.7 + 0.8 + 0.3
+    assert 4.0 < res.path_length_m < 6.5
     assert res.min_clearance_m > 1.0  # only the ground, 1.5 m below (body radius 0.17)
     # the planner ran on frames at the camera's 30 Hz
     assert np.diff(planner.frames) == pytest.approx(1 / 30, abs=0.005)

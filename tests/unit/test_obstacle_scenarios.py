@@ -25,6 +25,11 @@ SCENARIOS = [
     ("obstacle_low_wide.yaml", (0,)),
     ("obstacle_two_consecutive.yaml", (0, 1)),
 ]
+# flight time allowed, in straight-line times at cruise speed: the thesis's scenarios
+# are one or two escapes; in the dense field the planner also stops to look beside
+# itself (yaw scans) and backs out of pockets (over 50 redrawn worlds its median time
+# to the goal is about twice the straight-line time)
+DETOUR = {"obstacle_field.yaml": 3.0}
 
 
 def _world(mission) -> World:
@@ -47,6 +52,7 @@ def test_the_mission_reaches_the_goal_with_no_collision(name: str, seed: int) ->
     assert r.collisions == 0 and r.min_clearance_m > 0.0
     assert r.final_p_W[0] >= m.goal_x_m - m.planner.goal_tolerance_m
     assert r.mode_switches >= 2  # at least one escape and back (then DONE)
-    # reasonably direct: within twice the straight-line time at cruise speed
+    # reasonably direct: within twice (thrice in the dense field) the straight-line
+    # time at cruise speed
     straight_s = (m.goal_x_m - m.start_W_m[0]) / m.planner.limits.v_max_m_s
-    assert r.flight_time_s <= 2.0 * straight_s
+    assert r.flight_time_s <= DETOUR.get(name, 2.0) * straight_s
