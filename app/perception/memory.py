@@ -7,7 +7,8 @@ outside the field of view now, and a rollout that turns or slides toward it is F
 in the current image while the body sweeps through it. The thesis flies only what the
 current frame shows; this memory keeps the returns of the last ``keep_s`` seconds of
 frames that were planned with, one point per ``voxel_m`` cube, in F_W, and a rollout
-sample nearer than ``radius_m`` to any of them is a collision (see :func:`app.planning.patches.check_rollouts`).
+sample nearer than ``radius_m`` to any of them is a collision (see
+:func:`app.planning.patches.check_rollouts`).
 
 A memory is a value: :meth:`PointMemory.add` returns a new one, so the planner's
 step stays pure. Poses are the frames' own (the vehicle's estimate at capture): on a
@@ -64,7 +65,8 @@ class PointMemory:
     stamps_s: NDArray[np.float64] = field(default_factory=lambda: np.empty(0))
 
     def __post_init__(self) -> None:
-        if not (self.keep_s > 0 and self.voxel_m > 0 and self.columns >= 1 and self.max_range_m > 0 and self.radius_m > 0):
+        positive = (self.keep_s, self.voxel_m, self.max_range_m, self.radius_m)
+        if not (all(x > 0 for x in positive) and self.columns >= 1):
             raise PerceptionError("point memory needs keep_s, voxel_m, max_range_m, radius_m > 0 and columns >= 1")
 
     def __len__(self) -> int:

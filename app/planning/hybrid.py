@@ -37,9 +37,10 @@ Heading (an extension, on by default, off in the thesis preset): with
 ``escape.yaw_follow_speed_m_s`` > 0 each patch sample's yaw follows its horizontal
 velocity, rate-limited, and holds at rest; with ``escape.yaw_scan_deg`` > 0 a
 vehicle blocked at rest turns in place (event :class:`YawScan`) and searches escape
-points around the last colliding point from the new view. The body is a sphere for the collision model, so the yaw never changes
-the space a checked trajectory occupies; it moves the camera, and the check then
-uses the shield facing the capture heading.
+points around the last colliding point from the new view. The body is a sphere for
+the collision model, so the yaw never changes the space a checked trajectory
+occupies; it moves the camera, and the check then uses the shield facing the
+capture heading.
 
 A rollout that leaves the camera's view (OUT_OF_VIEW) is discarded without a mode
 change (section 4.1). Guards are evaluated on the planned state: at the start of a
@@ -549,9 +550,11 @@ class HybridPlanner:
         x = math.radians(self.cfg.escape.yaw_scan_deg)
         targets = (g, g + side * x, g - side * x)
         k = state.scans
-        while k < len(targets) and abs(math.atan2(math.sin(targets[k] - yaw0_rad), math.cos(targets[k] - yaw0_rad))) < _SCAN_SKIP_RAD:
+        while k < len(targets):
+            if abs(math.atan2(math.sin(targets[k] - yaw0_rad), math.cos(targets[k] - yaw0_rad))) >= _SCAN_SKIP_RAD:
+                return k, targets[k]
             k += 1
-        return (k, targets[k]) if k < len(targets) else None
+        return None
 
     def _recall(self, state: HybridState, now: float) -> tuple[tuple[float, NDArray[np.float64]], ...]:
         """The remembered dead-end escape points younger than ``escape.memory_s``."""
@@ -643,8 +646,8 @@ class HybridPlanner:
         ``escape.backout_after_s`` and the vehicle is at rest, yaw-scan or back out
         (:meth:`_scan`, :meth:`_backout`); while a heading of the scan is left, a
         vehicle still creeping is waited for (up to three times as long) before it
-        backs out. Otherwise nothing: the queue flies on, and
-        the streamer brakes to a hold where it runs dry.
+        backs out. Otherwise nothing: the queue flies on, and the streamer brakes to a
+        hold where it runs dry.
         """
         tail = state.tail
         state = replace(state, tail=None)

@@ -366,8 +366,8 @@ def check_rollout(
     With a point ``memory`` (:class:`app.perception.memory.PointMemory`), every
     sample, the near field included, is also checked against the returns of recent
     frames: one nearer than the memory's ``radius_m`` to a remembered return, and
-    nearer to it than the rollout's start is, is a
-    COLLISION (a rollout that starts close to an obstacle may still move away).
+    nearer to it than the rollout's start is, is a COLLISION (a rollout that starts
+    close to an obstacle may still move away).
 
     Parameters
     ----------
