@@ -59,12 +59,6 @@ def test_square_gates_passes_every_gate_without_touching_a_frame(tmp_path: Path)
     assert result["min_clearance_m"] > 0.0
 
 
-@pytest.mark.xfail(
-    reason="known limit: about half of real-time runs end stuck (the planner's "
-    "no-progress detector) instead of at the goal plane, and a back-out can graze; "
-    "see README Known limits",
-    strict=False,
-)
 def test_obstacle_field_reaches_the_goal_plane_without_collision(tmp_path: Path) -> None:
     code, result, err = run_mission(ROOT / "missions" / "obstacle_field.yaml", tmp_path)
     assert result["outcome"] == "success", err[-3000:]
