@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
 
-__all__ = ["PointMemory"]
+__all__ = ["PointMemory", "first_intrusion"]
 
 # voxel keys packed into one int64: 21 bits a component (+-1e6 voxels: +-100 km at 0.1 m)
 _BITS = 21
@@ -131,3 +131,15 @@ class PointMemory:
             return np.full(q.shape[0], np.inf)
         dist, _ = self._tree.query(q, k=1, distance_upper_bound=float(upper_m))
         return np.asarray(dist, dtype=float)
+
+
+def first_intrusion(d_m: NDArray[np.float64], radius_m: float) -> int | None:
+    """Index of the first sample of a path that comes too near a remembered point.
+
+    ``d_m`` (N,) holds each sample's distance to the nearest kept point
+    (:meth:`PointMemory.distance`); sample k >= 1 intrudes when it is nearer than
+    ``radius_m`` and nearer than sample 0 is (a path that starts close to an obstacle
+    may still move away from it). None when none does.
+    """
+    hit = np.flatnonzero(d_m[1:] < min(radius_m, float(d_m[0]))) + 1
+    return int(hit[0]) if hit.size else None

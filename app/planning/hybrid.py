@@ -74,7 +74,7 @@ from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
-from app.perception.memory import PointMemory
+from app.perception.memory import PointMemory, first_intrusion
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
@@ -724,11 +724,9 @@ class HybridPlanner:
         if state.seen is not None and len(state.seen):
             # the trail was checked against the frames it was planned with; what has
             # been seen since (an obstacle it passes close by) ends the back-out short
-            r = state.seen.radius_m
-            d = state.seen.distance(full[q], r)
-            hit = np.flatnonzero(d[1:] < min(r, float(d[0]))) + 1
-            if hit.size:
-                q = q[: int(hit[0])]
+            hit = first_intrusion(state.seen.distance(full[q], state.seen.radius_m), state.seen.radius_m)
+            if hit is not None:
+                q = q[:hit]
         path = full[q]
         length = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1))) if len(q) > 1 else 0.0
         if length < _TRAIL_STEP_M:

@@ -36,7 +36,7 @@ from app.config import LimitsConfig, PlannerConfig, ShieldConfig
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, shield_rotation_WS
-from app.perception.memory import PointMemory
+from app.perception.memory import PointMemory, first_intrusion
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.trajectory import Trajectory
 
@@ -419,9 +419,8 @@ def check_rollouts(
         i = int(bad[0]) + blind if bad.size else n
         j = n
         if d_mem is not None:
-            d = d_mem[start : start + n]
-            hit = np.flatnonzero(d[1:] < min(r_mem, float(d[0]))) + 1
-            j = int(hit[0]) if hit.size else n
+            hit = first_intrusion(d_mem[start : start + n], r_mem)
+            j = n if hit is None else hit
         start += n
         if j < i:
             out.append(RolloutCheck(CollisionState.COLLISION, j, states, blind, remembered=True))
@@ -513,8 +512,7 @@ def retrace(
     for a, b in zip(bounds[:-1], bounds[1:]):
         piece = P[a : b + 1]
         g = _polyline(piece)
-        if g is None:
-            continue
+        assert g is not None, "every piece holds a kept segment (cuts are at their ends)"
         t, p, v, acc = _trapezoid(piece, g, t_s_s, v_max_m_s, a_max_m_s2)
         parts.append((t + k0 * t_s_s, p, v, acc))
         k0 += len(t)

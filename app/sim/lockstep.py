@@ -587,7 +587,8 @@ def fly_lockstep(
                         break
                 if arrived and not queue:
                     break
-            t_next = min(next_frame_t, next_tick_t, t0 + limit_s)
+            # (once arrived, no more frames: only the ticks that fly the queue out)
+            t_next = min(next_tick_t if arrived else min(next_frame_t, next_tick_t), t0 + limit_s)
             veh.step(max(dt, round((t_next - veh.t_s) / dt) * dt))
     except SimDivergedError:
         outcome = FlightOutcome.DIVERGED

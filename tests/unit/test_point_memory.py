@@ -92,3 +92,15 @@ def test_bad_queries_are_refused() -> None:
         mem.distance(np.zeros(3), 0.25)
     assert mem.distance(np.zeros((0, 3)), 0.25).shape == (0,)
     assert np.all(PointMemory().distance(np.zeros((2, 3)), 0.25) == np.inf)
+
+
+def test_first_intrusion_is_the_first_sample_nearer_than_the_radius_and_the_start() -> None:
+    from app.perception.memory import first_intrusion
+
+    # starts 0.5 m away, comes to 0.2 m at sample 3 (0.25 m radius)
+    assert first_intrusion(np.array([0.5, 0.4, 0.3, 0.2, 0.1]), 0.25) == 3
+    # starts inside the radius at 0.1 m: moving away is allowed, coming nearer is not
+    assert first_intrusion(np.array([0.1, 0.15, 0.2, np.inf]), 0.25) is None
+    assert first_intrusion(np.array([0.1, 0.15, 0.05]), 0.25) == 2
+    # nothing within the radius (inf: none within the search bound)
+    assert first_intrusion(np.array([np.inf, np.inf]), 0.25) is None
