@@ -300,6 +300,45 @@ class PointMemoryConfig(_Model):
     radius_m: PosFloat = 0.25
 
 
+class RouteConfig(_Model):
+    """A map of what the flight has seen and a route over it (:mod:`app.planning.route`).
+
+    The escape search is local: it looks for a way round the obstacle in front, in
+    the current frame. In front of a cluster it can find nothing, or gaps that lead
+    into pockets, again and again. The route keeps every depth return near the goal's
+    altitude for the whole flight, in a 2-D grid. Once the vehicle has been blocked
+    at rest, the planner finds the shortest way to the goal plane around what has
+    been seen (unseen space counts as free), and the GOAL law aims at the farthest
+    point of that way that is in straight sight of the vehicle over the grid (at the
+    goal itself when that is in sight), until the vehicle is ``release_m`` closer to
+    the goal. The map is 2-D, so before that the local search may still pass over a
+    low obstacle. Off: the GOAL law aims at the goal (the thesis).
+    """
+
+    enabled: bool = True
+    # the route is followed from where the vehicle was blocked at rest (no admissible
+    # patch for escape.backout_after_s) until it is release_m closer to the goal
+    release_m: PosFloat = 3.0
+    cell_m: Annotated[float, Field(ge=0.05, le=1.0)] = 0.1
+    # a cell nearer than this to a seen return is blocked: the shield's half width
+    # (0.35 m) and a little, so a way the route takes can pass the shield check
+    inflate_m: PosFloat = 0.4
+    # returns within this of the goal's altitude are mapped (the shield's half
+    # height and a little)
+    band_m: PosFloat = 0.4
+    # returns beyond this optical depth are not mapped (stereo noise grows like z^2)
+    max_range_m: PosFloat = 4.0
+    # the grid spans the vehicle and the goal and this much around them
+    margin_m: PosFloat = 6.0
+    # the route is found again at most this often (and whenever the aim is reached)
+    replan_s: PosFloat = 0.5
+    # the aim point is at most this far along the route
+    lookahead_m: PosFloat = 6.0
+    # where on the goal plane the route may end: each metre from the goal line costs
+    # this many metres of route
+    lateral_weight: NonNegFloat = 0.5
+
+
 class ApfConfig(_Model):
     """Artificial potential field baseline (thesis section 5.5).
 
@@ -345,6 +384,7 @@ class PlannerConfig(_Model):
     escape: EscapeConfig = EscapeConfig()
     apf: ApfConfig = ApfConfig()
     point_memory: PointMemoryConfig = PointMemoryConfig()
+    route: RouteConfig = RouteConfig()
     goal_tolerance_m: PosFloat = 0.3
     stop_speed_m_s: PosFloat = 0.2
     stuck_timeout_s: PosFloat = 8.0

@@ -85,7 +85,7 @@ def _thesis(m: ObstacleFieldMission) -> dict[str, Any]:
     preset = getattr(EscapeConfig, "thesis", None)
     if preset is None:
         raise UsageError("planner 'thesis' needs EscapeConfig.thesis(), which this version lacks")
-    return {"kind": PlannerKind.HYBRID, "escape": preset(), "point_memory": {"enabled": False}}
+    return {"kind": PlannerKind.HYBRID, "escape": preset(), "point_memory": {"enabled": False}, "route": {"enabled": False}}
 
 
 # planner names of --planner: the changes each makes to the mission's planner config

@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
 
-__all__ = ["PointMemory", "first_intrusion"]
+__all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
 # voxel keys packed into one int64: 21 bits a component (+-1e6 voxels: +-100 km at 0.1 m)
 _BITS = 21
@@ -74,34 +74,17 @@ class PointMemory:
 
     def add(self, frame: DepthFrame) -> "PointMemory":
         """This memory with ``frame``'s valid returns added and stale ones dropped."""
-        cam = frame.camera
-        b = max(1, cam.width_px // self.columns)  # block edge, pixels
-        h, w = cam.height_px // b, cam.width_px // b
-        if h == 0 or w == 0:
-            raise PerceptionError(f"{self.columns} columns do not fit a {cam.width_px}x{cam.height_px} image")
-        # one point a block: the median of a 3 x 3 lattice of its pixels (holes and
-        # invalid pixels as far), which no single wild pixel moves and which cuts the
-        # stereo noise by about 2.4
-        g = max(1, b // 3)
-        offs = [b // 2 + g * k for k in (-1, 0, 1)] if b >= 3 else [b // 2] * 3
-        raw = np.asarray(frame.depth_m)
-        with np.errstate(invalid="ignore"):
-            lattice = np.stack(
-                [raw[oi : oi + h * b : b, oj : oj + w * b : b][:h, :w] for oi in offs for oj in offs], axis=2
-            ).astype(np.float64)
-            lattice[~(lattice >= cam.min_range_m)] = np.inf  # NaN and too near: far
-        d = np.partition(lattice, 4, axis=2)[:, :, 4]
-        x = ((b // 2 + b * np.arange(w)) - cam.cx_px) / cam.fx_px
-        y = ((b // 2 + b * np.arange(h)) - cam.cy_px) / cam.fy_px
-        ok = d <= min(cam.max_range_m, self.max_range_m)
-        ii, jj = np.nonzero(ok)
-        dz = d[ii, jj]
-        rays = np.stack([x[jj] * dz, y[ii] * dz, dz], axis=1)
-        R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
-        new = p_WC_W + rays @ R_WC.T
-        t = float(frame.stamp_s)
+        return self.add_returns(frame_returns(frame, self.columns, self.max_range_m)[0], frame.stamp_s)
+
+    def add_returns(self, new: NDArray[np.float64], stamp_s: float) -> "PointMemory":
+        """This memory with the returns ``new`` (N, 3, F_W, metres) of a frame at ``stamp_s`` added.
+
+        ``new`` is what :func:`frame_returns` gives for this memory's ``columns`` and
+        ``max_range_m``; returns older than ``keep_s`` before ``stamp_s`` are dropped.
+        """
+        t = float(stamp_s)
         if not math.isfinite(t):
-            raise PerceptionError(f"frame stamp must be finite, got {frame.stamp_s!r}")
+            raise PerceptionError(f"frame stamp must be finite, got {stamp_s!r}")
         young = self.stamps_s >= t - self.keep_s
         pts = np.concatenate([new, self.points_W[young]])
         stamps = np.concatenate([np.full(new.shape[0], t), self.stamps_s[young]])
@@ -131,6 +114,42 @@ class PointMemory:
             return np.full(q.shape[0], np.inf)
         dist, _ = self._tree.query(q, k=1, distance_upper_bound=float(upper_m))
         return np.asarray(dist, dtype=float)
+
+
+def frame_returns(
+    frame: DepthFrame, columns: int, max_range_m: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One return per image block of ``frame``: points (N, 3) in F_W and optical depths (N,), metres.
+
+    The image is cut into square blocks, ``columns`` across; each block's point is
+    the median of a 3 x 3 lattice of its pixels (holes, invalid and too-near pixels
+    as far) on its centre pixel's ray, kept when that optical depth is at most
+    ``max_range_m`` (and the camera's range).
+    """
+    cam = frame.camera
+    b = max(1, cam.width_px // columns)  # block edge, pixels
+    h, w = cam.height_px // b, cam.width_px // b
+    if h == 0 or w == 0:
+        raise PerceptionError(f"{columns} columns do not fit a {cam.width_px}x{cam.height_px} image")
+    # the median of a lattice, which no single wild pixel moves and which cuts the
+    # stereo noise by about 2.4
+    g = max(1, b // 3)
+    offs = [b // 2 + g * k for k in (-1, 0, 1)] if b >= 3 else [b // 2] * 3
+    raw = np.asarray(frame.depth_m)
+    with np.errstate(invalid="ignore"):
+        lattice = np.stack(
+            [raw[oi : oi + h * b : b, oj : oj + w * b : b][:h, :w] for oi in offs for oj in offs], axis=2
+        ).astype(np.float64)
+        lattice[~(lattice >= cam.min_range_m)] = np.inf  # NaN and too near: far
+    d = np.partition(lattice, 4, axis=2)[:, :, 4]
+    x = ((b // 2 + b * np.arange(w)) - cam.cx_px) / cam.fx_px
+    y = ((b // 2 + b * np.arange(h)) - cam.cy_px) / cam.fy_px
+    ok = d <= min(cam.max_range_m, max_range_m)
+    ii, jj = np.nonzero(ok)
+    dz = d[ii, jj]
+    rays = np.stack([x[jj] * dz, y[ii] * dz, dz], axis=1)
+    R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
+    return np.asarray(p_WC_W + rays @ R_WC.T, dtype=np.float64), dz
 
 
 def first_intrusion(d_m: NDArray[np.float64], radius_m: float) -> int | None:

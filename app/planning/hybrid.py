@@ -74,7 +74,7 @@ from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
-from app.perception.memory import PointMemory, first_intrusion
+from app.perception.memory import PointMemory, first_intrusion, frame_returns
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
@@ -101,11 +101,12 @@ from app.planning.protocol import (
     TailQueued,
     stuck_reason,
 )
+from app.planning.route import Route, SeenMap, find_route
 from app.planning.stability import lyapunov_matrix, lyapunov_value
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
 
-__all__ = ["BackedOut", "HybridState", "HybridPlanner", "Mode", "Outcome", "YawScan"]
+__all__ = ["BackedOut", "HybridState", "HybridPlanner", "Mode", "Outcome", "RoutePlanned", "YawScan"]
 
 _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
 # spacing of the remembered flown path (the trail a back-out retraces), metres, and
@@ -161,6 +162,25 @@ class YawScan(Event):
 
 
 @dataclass(frozen=True, eq=False)
+class RoutePlanned(Event):
+    """The route over the seen map moved the GOAL law's aim (``planner.route``).
+
+    Attributes
+    ----------
+    aim_W : (3,) ndarray
+        Where the GOAL law aims now, metres in F_W.
+    length_m : float
+        The route's length (with its lateral cost on the goal plane), metres.
+    direct : bool
+        The goal is in straight sight over the map: the aim is the goal.
+    """
+
+    aim_W: NDArray[np.float64]
+    length_m: float
+    direct: bool
+
+
+@dataclass(frozen=True, eq=False)
 class HybridState:
     """The automaton's discrete state and the planner's bookkeeping.
 
@@ -207,6 +227,20 @@ class HybridState:
     seen : PointMemory or None
         The returns of the recent frames planned with (``planner.point_memory``),
         against which every rollout is checked too; None when it is off.
+    seen_map : SeenMap or None
+        Every return near the goal's altitude seen so far (``planner.route``); None
+        when the route is off.
+    route : Route or None
+        The last route found; None when off, before the first frame, or when no
+        way was left in the grid (the GOAL law then aims at the goal).
+    route_s : float
+        When the route was last looked for, seconds.
+    best_route_m : float
+        Shortest route length so far since the map last lengthened it, metres:
+        getting ``goal_tolerance_m`` shorter is progress, as getting closer is.
+    route_until_m : float or None
+        The route is followed while the vehicle is farther than this from the goal
+        aim point, metres; None: the GOAL law aims at the goal.
     """
 
     mode: Mode
@@ -226,6 +260,11 @@ class HybridState:
     scans: int = 0
     last_collision_W: NDArray[np.float64] | None = None
     seen: PointMemory | None = None
+    seen_map: SeenMap | None = None
+    route: Route | None = None
+    route_s: float = -math.inf
+    best_route_m: float = math.inf
+    route_until_m: float | None = None
 
 
 def _finite3(name: str, x: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -414,6 +453,15 @@ class HybridPlanner:
         x0[0::2] = p0
         x0[1::2] = v0
 
+        # what the frame shows: the point memory, the seen map and the route over it
+        if frame is not None:
+            state, routed = self._perceive(state, frame, now, p0, dist)
+            if routed is not None:
+                events.append(routed)
+        aim = self._aim(state)
+        if state.mode is Mode.GOAL:
+            state = replace(state, reference_W=aim)
+
         # guards on the planned state
         if state.mode is Mode.GOAL and self.at_goal(state.goal, p0, v0):
             events.append(self._switch(now, state, Mode.DONE, x0, state.goal.p_W))
@@ -421,23 +469,17 @@ class HybridPlanner:
             done = replace(state, mode=Mode.DONE, outcome=Outcome.SUCCESS, switches=state.switches + 1)
             return done, None, tuple(events)
         if state.mode is Mode.ESCAPE and self.at_escape_point(state.reference_W, p0, v0):
-            events.append(self._switch(now, state, Mode.GOAL, x0, state.goal.p_W))
-            state = replace(
-                state, mode=Mode.GOAL, reference_W=state.goal.p_W, escape=None, switches=state.switches + 1
-            )
+            events.append(self._switch(now, state, Mode.GOAL, x0, aim))
+            state = replace(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
 
         if frame is None:
             events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_FRAME))
             return self._stuck_check(state, now, None, events)
-        mcfg = self.cfg.point_memory
-        if mcfg.enabled:
-            seen = state.seen or PointMemory(mcfg.keep_s, mcfg.voxel_m, mcfg.columns, mcfg.max_range_m, mcfg.radius_m)
-            state = replace(state, seen=seen.add(frame))
 
         # f: the active law's rollout; from ESCAPE, the GOAL rollout first (its guard)
         plans: list[tuple[Mode, NDArray[np.float64]]] = []
         if state.mode is Mode.ESCAPE and self.cfg.escape.exit_when_goal_free:
-            plans.append((Mode.GOAL, state.goal.p_W))
+            plans.append((Mode.GOAL, aim))
         plans.append((state.mode, state.reference_W))
         rollouts = [self.engine.rollout(_LAW[m], t0, p0, v0, ref, a0_W=a0) for m, ref in plans]
         verdicts = check_rollouts(self.checker, frame, rollouts, state.seen)
@@ -447,10 +489,8 @@ class HybridPlanner:
             rollout = rollouts[free[0]]
             if mode is not state.mode:
                 # G(ESCAPE -> GOAL), path form: the way on to the goal is checked FREE
-                events.append(self._switch(now, state, Mode.GOAL, x0, state.goal.p_W))
-                state = replace(
-                    state, mode=Mode.GOAL, reference_W=state.goal.p_W, escape=None, switches=state.switches + 1
-                )
+                events.append(self._switch(now, state, Mode.GOAL, x0, aim))
+                state = replace(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
         else:
             # the active law's collision decides where to search; else the GOAL one's
             hit = next((i for i in reversed(range(len(plans))) if verdicts[i].state is CollisionState.COLLISION), None)
@@ -506,6 +546,64 @@ class HybridPlanner:
 
     # ------------------------------------------------------------------ helpers
 
+    def _aim(self, state: HybridState) -> NDArray[np.float64]:
+        """The GOAL law's reference: the route's aim point, or the goal aim point."""
+        return state.route.aim_W if state.route is not None else state.goal.p_W
+
+    def _perceive(
+        self, state: HybridState, frame: DepthFrame, now: float, p0_W: NDArray[np.float64], dist_m: float
+    ) -> tuple[HybridState, RoutePlanned | None]:
+        """``state`` with ``frame``'s returns in the point memory and the seen map.
+
+        While the route is followed (``route_until_m``, set where the vehicle was
+        blocked at rest, :meth:`_discarded`) and the vehicle, ``dist_m`` from the goal
+        aim point, has not come ``route.release_m`` closer, the route is looked for
+        again from the planned state ``p0_W`` every ``route.replan_s``, and at once
+        when its aim is reached. A route shorter by
+        ``goal_tolerance_m`` than the best so far is progress; one the map has made
+        longer than the best becomes the new best (nothing else would ever count
+        as progress after a detour was found).
+        """
+        mcfg, rcfg = self.cfg.point_memory, self.cfg.route
+        if not (mcfg.enabled or rcfg.enabled):
+            return state, None
+        reach = max(mcfg.max_range_m if mcfg.enabled else 0.0, rcfg.max_range_m if rcfg.enabled else 0.0)
+        pts, depth = frame_returns(frame, mcfg.columns, reach)
+        if mcfg.enabled:
+            seen = state.seen or PointMemory(mcfg.keep_s, mcfg.voxel_m, mcfg.columns, mcfg.max_range_m, mcfg.radius_m)
+            state = replace(state, seen=seen.add_returns(pts[depth <= mcfg.max_range_m], frame.stamp_s))
+        if not rcfg.enabled:
+            return state, None
+        smap = state.seen_map or SeenMap(rcfg.cell_m, float(state.goal.z_m), rcfg.band_m)
+        state = replace(state, seen_map=smap.add(pts[depth <= rcfg.max_range_m]))
+        if state.route_until_m is None:
+            return state, None
+        if dist_m <= state.route_until_m:
+            # far enough past where it was blocked: aim at the goal again
+            state = replace(state, route=None, route_until_m=None, best_route_m=math.inf)
+            return state, RoutePlanned(now, state.goal.p_W.copy(), dist_m, True)
+        route = state.route
+        reached = (
+            route is not None
+            and not route.direct
+            and float(np.linalg.norm(route.aim_W[:2] - p0_W[:2])) <= self.cfg.goal_tolerance_m
+        )
+        if not (reached or now - state.route_s >= rcfg.replan_s):
+            return state, None
+        before = self._aim(state)
+        route = find_route(state.seen_map, p0_W, state.goal.p_W, rcfg, now)
+        state = replace(state, route=route, route_s=now)
+        if route is None:
+            return state, None
+        # an event when the aim moves (a new route), not at every look
+        moved = float(np.linalg.norm(route.aim_W - before)) > rcfg.cell_m
+        tol = self.cfg.goal_tolerance_m
+        if route.length_m <= state.best_route_m - tol:
+            state = replace(state, best_route_m=route.length_m, last_progress_s=now, scans=0)
+        elif route.length_m > state.best_route_m:
+            state = replace(state, best_route_m=route.length_m)
+        return state, (RoutePlanned(now, route.aim_W.copy(), route.length_m, route.direct) if moved else None)
+
     def _at_rest(self, v0_W: NDArray[np.float64], v_veh_W: NDArray[np.float64]) -> bool:
         lim = self.cfg.stop_speed_m_s
         return float(np.linalg.norm(v0_W)) <= lim and float(np.linalg.norm(v_veh_W)) <= lim
@@ -544,7 +642,7 @@ class HybridPlanner:
         self, state: HybridState, p0_W: NDArray[np.float64], yaw0_rad: float
     ) -> tuple[int, float] | None:
         """(index, heading) of the scan's next heading (see :meth:`_scan`), or None when used up."""
-        d_goal = state.goal.p_W - p0_W
+        d_goal = self._aim(state) - p0_W
         g = math.atan2(float(d_goal[1]), float(d_goal[0]))
         side = 1.0 if float(d_goal[1]) >= 0.0 else -1.0
         x = math.radians(self.cfg.escape.yaw_scan_deg)
@@ -663,6 +761,15 @@ class HybridPlanner:
             and now - state.last_ok_s >= ecfg.backout_after_s
             and float(np.linalg.norm(v_veh_W)) <= self.cfg.stop_speed_m_s
         )
+        rcfg = self.cfg.route
+        if resting and rcfg.enabled and p0_W is not None:
+            # blocked at rest: from here the GOAL law follows the route over what has
+            # been seen, until the vehicle is release_m closer to the goal
+            until = float(np.linalg.norm(state.goal.p_W - p0_W)) - rcfg.release_m
+            if state.route_until_m is None:
+                state = replace(state, route_until_m=until, route_s=-math.inf, best_route_m=math.inf)
+            elif until < state.route_until_m:
+                state = replace(state, route_until_m=until)
         # a turn only from a vehicle that has settled: one still creeping at the stop
         # speed (the autopilot's velocity integrator winds up in flight) drifts on
         # while it turns, toward the obstacle it stopped in front of

@@ -403,9 +403,12 @@ def check_rollouts(
     # would otherwise make every rollout from the queued end leave the view)
     p_start = np.concatenate([np.broadcast_to(r.p_W[0], r.p_W.shape) for r in rollouts])
     off0 = (p_all - p_start) @ R_WS
-    half_y, half_z = 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m
-    ahead_all = ((np.abs(off[:, 1]) <= half_y) & (np.abs(off[:, 2]) <= half_z)) | (
-        (np.abs(off0[:, 1]) <= half_y) & (np.abs(off0[:, 2]) <= half_z)
+    # ... and not behind either: a rollout along the shield's -x axis (away from where
+    # the camera looks, as after a yaw scan turned it) stays within half a shield
+    # sideways of where it starts, and is blind all the way
+    half_x, half_y, half_z = 0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m
+    ahead_all = ((off[:, 0] >= -half_x) & (np.abs(off[:, 1]) <= half_y) & (np.abs(off[:, 2]) <= half_z)) | (
+        (off0[:, 0] >= -half_x) & (np.abs(off0[:, 1]) <= half_y) & (np.abs(off0[:, 2]) <= half_z)
     )
     blind_all = (states_all == CollisionState.OUT_OF_VIEW) & (z_all < near_field_m) & ahead_all
     out: list[RolloutCheck] = []

@@ -7,10 +7,18 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from app.config import CameraConfig, EscapeConfig, PlannerConfig, PointMemoryConfig, ShieldConfig, ShieldFacing
+from app.config import (
+    CameraConfig,
+    EscapeConfig,
+    PlannerConfig,
+    PointMemoryConfig,
+    RouteConfig,
+    ShieldConfig,
+    ShieldFacing,
+)
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionState
-from app.planning.hybrid import BackedOut, HybridPlanner, YawScan
+from app.planning.hybrid import BackedOut, HybridPlanner, RoutePlanned, YawScan
 from app.planning.lqr import LawMode
 from app.planning.patches import check_rollout
 from app.planning.protocol import (
@@ -30,12 +38,14 @@ from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
 
 CAMERA = CameraModel.from_config(CameraConfig(width_px=320, height_px=180))
-# the automaton at a fixed heading (the camera faces +x): the heading section below
-# tests the default, which turns the camera
+# the automaton at a fixed heading (the camera faces +x) and aiming at the goal: the
+# heading section below tests the default heading, which turns the camera, and the
+# route section the default aim, the route over what has been seen
 FIXED = EscapeConfig(yaw_follow_speed_m_s=0.0, yaw_scan_deg=0.0)
-CFG = PlannerConfig(escape=FIXED)
+NO_ROUTE = RouteConfig(enabled=False)
+CFG = PlannerConfig(escape=FIXED, route=NO_ROUTE)
 # the thesis's automaton: ESCAPE is left only at the escape point at rest
-THESIS = PlannerConfig(escape=EscapeConfig.thesis())
+THESIS = PlannerConfig(escape=EscapeConfig.thesis(), route=NO_ROUTE)
 GOAL = Goal(12.0, 0.0, 1.5)
 
 
@@ -373,7 +383,8 @@ def test_the_thesis_preset_never_backs_out() -> None:
 
 # ---------------------------------------------------------------- heading as part of the plan
 
-YAWING = PlannerConfig()  # the default: yaw follows the velocity, a scan at rest
+# the default heading: yaw follows the velocity, a scan at rest (aiming at the goal)
+YAWING = PlannerConfig(route=NO_ROUTE)
 
 
 def test_the_default_planner_turns_the_camera() -> None:
@@ -430,7 +441,7 @@ def test_blocked_at_rest_a_yawing_planner_turns_in_place_before_backing_out() ->
 
 def test_a_plan_with_no_successor_ends_in_a_stop_on_the_checked_tail_and_replans_from_it() -> None:
     # without the point memory, so that the wall can go away (a door that opens)
-    pl = _planner(PlannerConfig(escape=FIXED, point_memory=PointMemoryConfig(enabled=False)))
+    pl = _planner(PlannerConfig(escape=FIXED, point_memory=PointMemoryConfig(enabled=False), route=NO_ROUTE))
     T = CFG.t_s_s
     st = pl.initial_state(_vs(0.0), GOAL)
     p0, v0 = np.array([1.0, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
@@ -479,6 +490,48 @@ def test_an_obstacle_seen_before_blocks_the_way_after_it_left_the_view() -> None
     v = check_rollout(pl.checker, blank, r, st1.seen)
     assert v.state is CollisionState.COLLISION and v.remembered
     # off: the thesis's check of the current frame alone
-    off = _planner(PlannerConfig(escape=FIXED, point_memory=PointMemoryConfig(enabled=False)))
+    off = _planner(PlannerConfig(escape=FIXED, point_memory=PointMemoryConfig(enabled=False), route=NO_ROUTE))
     st_off, _, _ = off.step(off.initial_state(_vs(0.0), GOAL), _vs(1.0, p0, v0), _render(p0, boxes=[box]), _qe(1.2, p0, v0))
     assert st_off.seen is None
+
+
+# ---------------------------------------------------------------- the route over what was seen
+
+ROUTED = PlannerConfig(escape=FIXED)  # the default route, at a fixed heading
+WIDE = (((1.5, 0.0, 1.5), (0.4, 8.0, 3.0)),)  # wider than the escape search's reach
+
+
+def test_blocked_at_rest_the_goal_law_follows_the_route_until_released() -> None:
+    pl = _planner(ROUTED)
+    st = pl.initial_state(_vs(0.0), GOAL)
+    frame = _render((0, 0, 1.5), boxes=WIDE)
+    st, patch, events = pl.step(st, _vs(0.0), frame, None)
+    assert patch is None and st.route is None and st.route_until_m is None
+    assert any(isinstance(e, PatchDiscarded) and e.reason is DiscardReason.NO_ESCAPE for e in events)
+    # no admissible patch at rest for backout_after_s: the route is engaged ...
+    t = 1.5 * CFG.escape.backout_after_s
+    st, _, _ = pl.step(st, _vs(t), frame, None)
+    assert st.route_until_m == pytest.approx(12.0 - ROUTED.route.release_m)
+    # ... and found at the next look: round the seen part of the box, in sight
+    st, _, events = pl.step(st, _vs(t + 0.1), frame, None)
+    planned = [e for e in events if isinstance(e, RoutePlanned)]
+    assert st.route is not None and not st.route.direct and len(planned) == 1
+    assert abs(st.route.aim_W[1]) > 1.0 and st.route.aim_W[2] == pytest.approx(GOAL.z_m)
+    assert st.mode is Mode.GOAL
+    np.testing.assert_array_equal(st.reference_W, st.route.aim_W)
+    # release_m closer to the goal: the GOAL law aims at the goal again
+    p = (ROUTED.route.release_m + 0.1, 0.0, 1.5)
+    st, _, events = pl.step(st, _vs(t + 0.2, p), _render(p), None)
+    assert st.route is None and st.route_until_m is None
+    assert [e.direct for e in events if isinstance(e, RoutePlanned)] == [True]
+    if st.mode is Mode.GOAL:
+        np.testing.assert_array_equal(st.reference_W, GOAL.p_W)
+
+
+def test_without_a_block_the_route_is_never_looked_for() -> None:
+    pl = _planner(ROUTED)
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st, patch, events = pl.step(st, _vs(0.0), _render((0, 0, 1.5), boxes=(((3.5, 0.0, 1.5), (0.4, 1.0, 3.0)),)), None)
+    assert patch is not None and st.route is None and st.route_until_m is None
+    assert st.seen_map is not None and len(st.seen_map) > 0  # the map is kept all the same
+    assert not any(isinstance(e, RoutePlanned) for e in events)

@@ -148,6 +148,17 @@ def test_a_sideways_move_in_the_near_field_is_never_skipped_as_blind() -> None:
     assert np.all(np.abs(r.p_W[: v.blind, 1]) <= 0.5 * ShieldConfig().psi_y_m)
 
 
+def test_a_move_behind_the_camera_is_never_skipped_as_blind() -> None:
+    # straight back along the camera axis: within half a shield sideways all the way,
+    # yet behind where the camera looks (a yaw scan can leave the camera facing away
+    # from the way on)
+    checker = CollisionChecker(CAMERA, ShieldConfig())
+    r = ENGINE.rollout(LawMode.ESCAPE, 0.0, (0.0, 0, 1.5), (0, 0, 0), (-2.0, 0.0, 1.5))
+    v = check_rollout(checker, _wall_frame(8.0), r)
+    assert v.state is CollisionState.OUT_OF_VIEW
+    assert np.all(r.p_W[: v.blind, 0] >= -0.5 * ShieldConfig().psi_x_m)
+
+
 def test_retrace_follows_the_polyline_rest_to_rest_within_the_limits() -> None:
     from app.planning.patches import retrace
 

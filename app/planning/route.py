@@ -1,0 +1,267 @@
+"""A map of what the flight has seen, and the shortest way over it to the goal plane.
+
+The escape search of section 3.3 is local: it looks for a way round the obstacle in
+front, in the current frame. In front of a cluster of obstacles whose gaps are about
+the shield's width it finds nothing, or gaps that lead into pockets, frame after
+frame (the stuck case of thesis Fig. 5.13, which more directions and planes, a yaw
+scan and back-outs make rarer but do not remove). Here every depth return near the
+goal's altitude is kept for the whole flight in a 2-D grid (:class:`SeenMap`), and
+:func:`find_route` finds the shortest 8-connected way from the vehicle to the goal
+plane x = x_g around the seen returns grown by ``inflate_m``, counting unseen space as
+free (the optimistic assumption of D* and of PX4-Avoidance's global planner). The
+GOAL law then aims at the route's aim point: the goal itself when the straight line
+to it is clear over the grid, else the farthest point of the route, up to
+``lookahead_m`` along it, that is in straight sight of the vehicle. Everything flown
+is still checked against the depth image and the point memory: the route only
+chooses where the GOAL law goes.
+
+The grid spans the vehicle and the goal and ``margin_m`` around them, so a route
+never leaves that box. The shortest paths come from
+:func:`scipy.sparse.csgraph.dijkstra` from one node joined to every free cell of the
+goal plane (each joined at ``lateral_weight`` times its distance from the goal line),
+so the route ends where on the plane is cheapest.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from app.config import RouteConfig
+from app.errors import PlanningError
+
+__all__ = ["Route", "SeenMap", "find_route"]
+
+# cell keys packed into one int64: 31 bits a component (+-1e9 cells)
+_BITS = 31
+_OFFSET = 1 << (_BITS - 1)
+# at most this many cells in the route's grid (a 60 m x 60 m box at 0.1 m)
+_MAX_CELLS = 360_000
+
+
+@dataclass(frozen=True, eq=False)
+class SeenMap:
+    """The grid cells in which a return near the mapped altitude has been seen.
+
+    A value: :meth:`add` returns a new map.
+
+    Attributes
+    ----------
+    cell_m : float
+        Edge of the square cells, metres.
+    z_m : float
+        The altitude mapped (the goal's), metres in F_W.
+    band_m : float
+        Returns within this of ``z_m`` are mapped, metres.
+    keys : (N,) int64 ndarray
+        The occupied cells, packed and sorted.
+    """
+
+    cell_m: float
+    z_m: float
+    band_m: float
+    keys: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, dtype=np.int64))
+
+    def __post_init__(self) -> None:
+        if not (self.cell_m > 0 and self.band_m > 0 and math.isfinite(self.z_m)):
+            raise PlanningError("seen map needs cell_m > 0, band_m > 0 and a finite altitude")
+
+    def __len__(self) -> int:
+        return int(self.keys.shape[0])
+
+    def add(self, points_W: NDArray[np.float64]) -> "SeenMap":
+        """This map with the returns ``points_W`` (N, 3, metres in F_W) in the band added."""
+        p = np.asarray(points_W, dtype=float).reshape(-1, 3)
+        p = p[np.abs(p[:, 2] - self.z_m) <= self.band_m]
+        if p.shape[0] == 0:
+            return self
+        k = np.floor(p[:, :2] / self.cell_m).astype(np.int64) + _OFFSET
+        if int(k.min()) < 0 or int(k.max()) >= (1 << _BITS):
+            raise PlanningError("seen map: a return lies too far from the origin to index")
+        new = (k[:, 0] << _BITS) | k[:, 1]
+        merged = np.union1d(self.keys, new)
+        if merged.shape[0] == self.keys.shape[0]:
+            return self
+        return replace(self, keys=merged)
+
+    def cells(self) -> NDArray[np.int64]:
+        """The occupied cells as (N, 2) indices ``floor(xy / cell_m)``."""
+        return np.stack([(self.keys >> _BITS) - _OFFSET, (self.keys & ((1 << _BITS) - 1)) - _OFFSET], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class Route:
+    """The way found to the goal plane.
+
+    Attributes
+    ----------
+    path_W : (M, 2) ndarray
+        From the vehicle to the goal plane, x-y in F_W, metres (one point a cell).
+    length_m : float
+        The route's length plus its lateral cost on the plane, metres.
+    aim_W : (3,) ndarray
+        Where the GOAL law aims, at the goal's altitude, metres in F_W.
+    direct : bool
+        The goal is in straight sight: the aim is the goal.
+    stamp_s : float
+        When it was found, seconds.
+    """
+
+    path_W: NDArray[np.float64]
+    length_m: float
+    aim_W: NDArray[np.float64]
+    direct: bool
+    stamp_s: float
+
+
+def _segment_clear(
+    blocked: NDArray[np.bool_],
+    x0_m: float,
+    y0_m: float,
+    cell_m: float,
+    a_W: NDArray[np.float64],
+    b_W: NDArray[np.float64],
+    skip_m: float,
+) -> bool:
+    """No blocked cell on the segment a -> b (x-y), past ``skip_m`` from a; outside the grid is clear."""
+    d = b_W - a_W
+    n = float(np.hypot(d[0], d[1]))
+    if n <= skip_m:
+        return True
+    s = np.arange(skip_m, n + 0.5 * cell_m, 0.5 * cell_m)
+    s = np.minimum(s, n)
+    pts = a_W[None, :] + (s / n)[:, None] * d[None, :]
+    j = np.floor((pts[:, 0] - x0_m) / cell_m).astype(np.int64)
+    i = np.floor((pts[:, 1] - y0_m) / cell_m).astype(np.int64)
+    inside = (i >= 0) & (i < blocked.shape[0]) & (j >= 0) & (j < blocked.shape[1])
+    return not bool(np.any(blocked[i[inside], j[inside]]))
+
+
+def find_route(
+    seen: SeenMap,
+    p_W: NDArray[np.float64],
+    goal_W: NDArray[np.float64],
+    cfg: RouteConfig,
+    stamp_s: float,
+) -> Route | None:
+    """The shortest way from ``p_W`` to the goal plane x = ``goal_W[0]`` around ``seen``.
+
+    Parameters
+    ----------
+    seen : SeenMap
+    p_W : (3,) ndarray
+        Where the route starts (the planned state), metres in F_W.
+    goal_W : (3,) ndarray
+        The goal aim point; its x is the goal plane, its y the goal line, metres.
+    cfg : RouteConfig
+    stamp_s : float
+
+    Returns
+    -------
+    Route or None
+        None when no free way to the plane is left in the grid (the caller aims at
+        the goal). A start inside a grown return starts from the nearest free cell.
+    """
+    c = float(seen.cell_m)
+    p = np.asarray(p_W, dtype=float)[:2]
+    g = np.asarray(goal_W, dtype=float)
+    m = float(cfg.margin_m)
+    x0, x1 = min(p[0], g[0]) - m, max(p[0], g[0]) + m
+    y0, y1 = min(p[1], g[1]) - m, max(p[1], g[1]) + m
+    nx, ny = int(math.ceil((x1 - x0) / c)), int(math.ceil((y1 - y0) / c))
+    if nx * ny > _MAX_CELLS:
+        raise PlanningError(
+            f"route grid of {nx} x {ny} cells is too large: the vehicle is {abs(p[0] - g[0]):.0f} m from the goal; "
+            "raise planner.route.cell_m"
+        )
+    occ = np.zeros((ny, nx), dtype=bool)
+    if len(seen):
+        ij = seen.cells()
+        jj = ij[:, 0] - int(math.floor(x0 / c))
+        ii = ij[:, 1] - int(math.floor(y0 / c))
+        # the grid's cells are offset from the map's by x0 mod c: at most one cell, within the inflation
+        inside = (ii >= 0) & (ii < ny) & (jj >= 0) & (jj < nx)
+        occ[ii[inside], jj[inside]] = True
+    if occ.any():
+        blocked = ndimage.distance_transform_edt(~occ) * c < cfg.inflate_m
+    else:
+        blocked = occ
+    free = ~blocked
+    if not free.any():
+        return None
+
+    def cell_of(xy: NDArray[np.float64]) -> tuple[int, int]:
+        j = min(max(int(math.floor((xy[0] - x0) / c)), 0), nx - 1)
+        i = min(max(int(math.floor((xy[1] - y0) / c)), 0), ny - 1)
+        return i, j
+
+    si, sj = cell_of(p)
+    if blocked[si, sj]:
+        # inside a grown return (the shield check allows closer than the inflation):
+        # start from the nearest free cell
+        _, (ni, nj) = ndimage.distance_transform_edt(blocked, return_indices=True)
+        si, sj = int(ni[si, sj]), int(nj[si, sj])
+    n = nx * ny
+    idx = np.arange(n).reshape(ny, nx)
+    rows, cols, wts = [], [], []
+    for di, dj, w in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2.0)), (1, -1, math.sqrt(2.0))):
+        a = idx[: ny - di, max(0, -dj) : nx - max(0, dj)]
+        b = idx[di:, max(0, dj) : nx + min(0, dj)]
+        ok = free.ravel()[a.ravel()] & free.ravel()[b.ravel()]
+        rows.append(a.ravel()[ok])
+        cols.append(b.ravel()[ok])
+        wts.append(np.full(int(ok.sum()), w * c))
+    # the goal plane: the first column whose centre is at or past x_g, joined to one
+    # source node at its lateral cost
+    jg = min(max(int(math.ceil((g[0] - x0) / c - 0.5)), 0), nx - 1)
+    gi = np.flatnonzero(free[:, jg])
+    if gi.size == 0:
+        return None
+    yc = y0 + (gi + 0.5) * c
+    rows.append(np.full(gi.size, n))
+    cols.append(idx[gi, jg])
+    # a zero weight would be no edge in a sparse matrix
+    wts.append(1e-9 + cfg.lateral_weight * np.abs(yc - g[1]))
+    graph = coo_matrix(
+        (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n + 1, n + 1)
+    ).tocsr()
+    dist, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
+    start = int(idx[si, sj])
+    if not math.isfinite(float(dist[start])):
+        return None
+    chain = [start]
+    while True:
+        k = int(pred[chain[-1]])
+        if k < 0 or k == n:
+            break
+        chain.append(k)
+    cells = np.array(chain)
+    path = np.stack([x0 + (cells % nx + 0.5) * c, y0 + (cells // nx + 0.5) * c], axis=1)
+    path = np.vstack([p, path])
+    length = float(dist[start]) + float(np.hypot(*(path[1] - p)))
+
+    skip = cfg.inflate_m + c
+    goal_xy = g[:2]
+    if _segment_clear(blocked, x0, y0, c, p, goal_xy, skip):
+        aim, direct = goal_xy, True
+    else:
+        along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        last = 1
+        for k in range(1, int(np.searchsorted(along, cfg.lookahead_m, side="right"))):
+            if not _segment_clear(blocked, x0, y0, c, p, path[k], skip):
+                break
+            last = k
+        aim, direct = path[min(last, len(path) - 1)], False
+    return Route(
+        path_W=path,
+        length_m=length,
+        aim_W=np.array([aim[0], aim[1], g[2]]),
+        direct=direct,
+        stamp_s=float(stamp_s),
+    )

@@ -1,0 +1,106 @@
+"""The seen map and the route over it: hand-built maps with known shortest ways."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.config import RouteConfig
+from app.errors import PlanningError
+from app.planning.route import SeenMap, find_route
+
+CFG = RouteConfig()
+Z = 1.5
+START = np.array([0.0, 0.0, Z])
+GOAL = np.array([20.0, 0.0, Z])
+
+
+def _map(points_xy, z: float = Z) -> SeenMap:
+    p = np.asarray(points_xy, dtype=float).reshape(-1, 2)
+    return SeenMap(CFG.cell_m, Z, CFG.band_m).add(np.column_stack([p, np.full(len(p), z)]))
+
+
+def _wall(x: float, y0: float, y1: float) -> np.ndarray:
+    ys = np.arange(y0, y1 + 1e-9, 0.05)
+    return np.column_stack([np.full_like(ys, x), ys])
+
+
+def _clear(seen: SeenMap, a, b, r: float) -> bool:
+    """No mapped cell centre within r of the segment a -> b (x-y)."""
+    c = (seen.cells() + 0.5) * seen.cell_m
+    a, b = np.asarray(a, float)[:2], np.asarray(b, float)[:2]
+    d = b - a
+    t = np.clip(((c - a) @ d) / float(d @ d), 0.0, 1.0)
+    return bool(np.all(np.linalg.norm(c - (a + t[:, None] * d), axis=1) >= r))
+
+
+def test_with_nothing_seen_the_route_is_the_straight_line_and_the_aim_the_goal() -> None:
+    r = find_route(_map(np.empty((0, 2))), START, GOAL, CFG, 1.0)
+    assert r is not None and r.direct and r.stamp_s == 1.0
+    np.testing.assert_array_equal(r.aim_W, GOAL)
+    # straight along +x on the grid: 20 m, to within a cell
+    assert r.length_m == pytest.approx(20.0, abs=CFG.cell_m)
+    assert np.abs(r.path_W[:, 1]).max() <= CFG.cell_m
+
+
+def test_a_wall_across_the_line_is_passed_round_its_nearer_end() -> None:
+    seen = _map(_wall(5.0, -3.0, 2.0))  # its +y end is the nearer one
+    r = find_route(seen, START, GOAL, CFG, 0.0)
+    assert r is not None and not r.direct
+    # the way round the end at y = 2 + inflate_m, and back to the goal line (the
+    # lateral cost pulls it there): the Euclidean lower bound, and the 8-connected
+    # grid's at most 8 % more
+    e = CFG.inflate_m
+    lower = math.hypot(5.0, 2.0 + e) + math.hypot(15.0, 2.0 + e)
+    assert lower - 2 * CFG.cell_m <= r.length_m <= 1.09 * lower
+    assert r.path_W[:, 1].max() >= 2.0 + e - CFG.cell_m
+    # the aim: beside the wall's end, and in straight sight past the grown returns
+    assert r.aim_W[1] >= 2.0 + e - 2 * CFG.cell_m and r.aim_W[2] == Z
+    assert _clear(seen, START, r.aim_W, e - CFG.cell_m)
+    # the route never passes nearer a return than the inflation (to within a cell)
+    assert _clear(seen, r.path_W[1], r.path_W[-1], 0.0)
+    c = (seen.cells() + 0.5) * seen.cell_m
+    gaps = np.linalg.norm(r.path_W[1:, None, :] - c[None, :, :], axis=2).min(axis=1)
+    assert gaps.min() >= e - 1.5 * CFG.cell_m
+
+
+def test_the_aim_is_at_most_lookahead_along_the_route() -> None:
+    cfg = CFG.model_copy(update={"lookahead_m": 2.0})
+    r = find_route(_map(_wall(5.0, -3.0, 2.0)), START, GOAL, cfg, 0.0)
+    assert r is not None and not r.direct
+    assert np.linalg.norm(r.aim_W[:2] - START[:2]) <= 2.0 + 1e-9
+
+
+def test_returns_outside_the_band_are_not_mapped() -> None:
+    above = _map(_wall(5.0, -3.0, 3.0), z=Z + CFG.band_m + 0.05)
+    assert len(above) == 0
+    r = find_route(above, START, GOAL, CFG, 0.0)
+    assert r is not None and r.direct
+
+
+def test_adding_nothing_new_returns_the_same_map() -> None:
+    seen = _map(_wall(5.0, -1.0, 1.0))
+    again = seen.add(np.array([[5.0, 0.0, Z]]))
+    assert again is seen and len(seen) > 0
+
+
+def test_a_start_inside_a_grown_return_routes_from_the_nearest_free_cell() -> None:
+    seen = _map(_wall(0.3, -3.0, 3.0))  # 0.3 m in front: inside the 0.4 m inflation
+    r = find_route(seen, START, GOAL, CFG, 0.0)
+    assert r is not None and not r.direct
+    np.testing.assert_array_equal(r.path_W[0], START[:2])
+    assert np.linalg.norm(r.path_W[1] - START[:2]) <= CFG.inflate_m + 2 * CFG.cell_m
+    assert r.path_W[-1][0] >= GOAL[0] - CFG.cell_m
+
+
+def test_a_vehicle_walled_in_has_no_route() -> None:
+    a = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    ring = np.column_stack([1.5 * np.cos(a), 1.5 * np.sin(a)])
+    assert find_route(_map(ring), START, GOAL, CFG, 0.0) is None
+
+
+def test_a_goal_beyond_the_grid_limit_is_a_clear_error() -> None:
+    with pytest.raises(PlanningError, match="raise planner.route.cell_m"):
+        find_route(_map(np.empty((0, 2))), START, np.array([500.0, 0.0, Z]), CFG, 0.0)
