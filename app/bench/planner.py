@@ -8,6 +8,11 @@ percentiles are over both, in equal numbers. The per-frame preparation of the
 collision checker (effective depth, range-minimum table) is paid once per depth frame
 whatever the planner does, so it is timed separately (``frame_prepare_*``) and
 excluded from ``plan_cycle_*``; ``plan_cycle_with_prepare_p99_ms`` includes it.
+
+``route_*`` times :func:`~app.planning.route.find_route` over the map of the blocked
+scenes' returns, 20 m from the goal: the planner looks for a route at most every
+``planner.route.replan_s`` (2 Hz), and only once it has been blocked at rest, so
+it is not part of a plan cycle.
 """
 
 from __future__ import annotations
@@ -21,7 +26,9 @@ from app.config import CameraConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.planning.apf import ApfPlanner
 from app.planning.hybrid import HybridPlanner
+from app.perception.memory import frame_returns
 from app.planning.protocol import Goal, ModeSwitch
+from app.planning.route import SeenMap, find_route
 from app.planning.trajectory import TrajectorySample
 from app.state import VehicleState
 
@@ -113,6 +120,17 @@ def run(quick: bool = False) -> dict[str, Any]:
             t4 = time.perf_counter()
             apf.step(a_state, vs, f, queue_end)
             apf_s.append(time.perf_counter() - t4)
+    rcfg = cfg.route
+    seen = SeenMap(rcfg.cell_m, goal.z_m, rcfg.band_m)
+    for blocked, frame in frames:
+        if blocked:
+            seen = seen.add(frame_returns(frame, cfg.point_memory.columns, rcfg.max_range_m)[0])
+    route_s: list[float] = []
+    for _ in range(5 if quick else 30):
+        t0 = time.perf_counter()
+        route = find_route(seen, p_W, goal.p_W, rcfg, 0.0)
+        route_s.append(time.perf_counter() - t0)
+    r50, r99, _ = _percentiles(route_s)
     p50, p99, pmax = _percentiles(plan_s)
     q50, q99, _ = _percentiles(prep_s)
     a50, a99, _ = _percentiles(apf_s)
@@ -139,5 +157,9 @@ def run(quick: bool = False) -> dict[str, Any]:
         "plan_cycle_with_prepare_p99_ms": w99,
         "apf_cycle_p50_ms": a50,
         "apf_cycle_p99_ms": a99,
+        "route_p50_ms": r50,
+        "route_p99_ms": r99,
+        "route_map_cells": len(seen),
+        "route_direct": None if route is None else route.direct,
         "target_plan_cycle_p99_ms": 1.0,
     }

@@ -28,7 +28,7 @@
   found by the search of section 3.3 from the colliding sample (among its usable
   candidates, in its ranking, the first one whose rollout is FREE too; see
   :mod:`app.perception.escape` for the ranking and margins); ESCAPE -> GOAL resets it
-  to the goal aim point.
+  to the goal aim point (or, while a route is followed, to the route's aim).
 
 With ``EscapeConfig.thesis()`` every extension is off and the automaton is the
 thesis's.
@@ -56,9 +56,18 @@ checked at speed. Every rollout is also checked against a short memory of the de
 returns planned with (``planner.point_memory``), for obstacles beside the vehicle
 that have left the camera's view.
 
+Route (an extension, ``planner.route``, off in the thesis preset): every return
+near the goal's altitude is kept in a 2-D map for the whole flight
+(:mod:`app.planning.route`). Once the vehicle has been blocked at rest (no admissible
+patch for ``escape.backout_after_s``), the GOAL law's reference is the aim point of
+the shortest route to the goal plane round what has been seen, found again every
+``route.replan_s``, until the vehicle is ``route.release_m`` closer to the goal; a
+shorter route counts as progress. Everything flown is still checked as above.
+
 "Stuck" (thesis Fig. 5.13) is no admissible patch, or no progress toward the goal
-(``goal_tolerance_m`` closer), for ``stuck_timeout_s``; the outcome becomes STUCK and
-the planner stops producing patches (the streamer brakes and holds).
+(``goal_tolerance_m`` closer, or a route that much shorter), for
+``stuck_timeout_s``; the outcome becomes STUCK and the planner stops producing
+patches (the streamer brakes and holds).
 """
 
 from __future__ import annotations
