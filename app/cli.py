@@ -10,10 +10,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import math
 import sys
 from typing import Any, Callable, Sequence
 
-from app.errors import DepthpilotError
+from app.errors import DepthpilotError, UsageError
 
 BENCHES = {
     "perception": "app.bench.perception:run",
@@ -105,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=sorted(BENCHES))
     b.add_argument("--json", action="store_true", help="print only the JSON object")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+    b.add_argument("--spin-ms", type=float, default=None, metavar="MS",
+                   help="stream only: busy-wait the last MS milliseconds before each setpoint deadline")
 
     s = sub.add_parser("sim", help="the simulator: fake PX4 (MAVLink/UDP) + depth camera (ZMQ)")
     s.add_argument("sim_mode", nargs="?", choices=["camera"],
@@ -205,7 +208,14 @@ def _dispatch(args: argparse.Namespace) -> int:
             print(path)
         return 0
     if args.command == "bench":
-        result = _load(BENCHES[args.what])(quick=args.quick)
+        kwargs: dict[str, Any] = {"quick": args.quick}
+        if args.spin_ms is not None:
+            if args.what != "stream":
+                raise UsageError("--spin-ms applies to 'bench stream' only")
+            if not (math.isfinite(args.spin_ms) and 0.0 <= args.spin_ms <= 20.0):
+                raise UsageError(f"--spin-ms must be between 0 and 20 ms, got {args.spin_ms}")
+            kwargs["spin_s"] = args.spin_ms / 1000.0
+        result = _load(BENCHES[args.what])(**kwargs)
         _print_result(result, args.json)
         return 0
     if args.command == "sim":
