@@ -128,7 +128,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     route_s: list[float] = []
     for _ in range(5 if quick else 30):
         t0 = time.perf_counter()
-        route = find_route(seen, p_W, goal.p_W, rcfg, 0.0)
+        route = find_route(seen, p_W, goal.p_W, rcfg)
         route_s.append(time.perf_counter() - t0)
     r50, r99, _ = _percentiles(route_s)
     p50, p99, pmax = _percentiles(plan_s)

@@ -42,8 +42,8 @@ from app.missions.base import (
 )
 from app.perception.camera import CameraModel
 from app.planning import Goal, make_planner
-from app.planning.loop import LoopModel, feedforward
 from app.planning.hybrid import BackedOut, RoutePlanned, YawScan
+from app.planning.loop import LoopModel, feedforward
 from app.planning.protocol import CollisionPredicted, GoalReached, ModeSwitch, Outcome as PlannerOutcome, PatchDiscarded, Stuck
 from app.planning.trajectory import Trajectory, TrajectorySample
 

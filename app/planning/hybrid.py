@@ -600,7 +600,7 @@ class HybridPlanner:
         if not (reached or now - state.route_s >= rcfg.replan_s):
             return state, None
         before = self._aim(state)
-        route = find_route(state.seen_map, p0_W, state.goal.p_W, rcfg, now)
+        route = find_route(state.seen_map, p0_W, state.goal.p_W, rcfg)
         state = replace(state, route=route, route_s=now)
         if route is None:
             return state, None

@@ -109,15 +109,12 @@ class Route:
         Where the GOAL law aims, at the goal's altitude, metres in F_W.
     direct : bool
         The goal is in straight sight: the aim is the goal.
-    stamp_s : float
-        When it was found, seconds.
     """
 
     path_W: NDArray[np.float64]
     length_m: float
     aim_W: NDArray[np.float64]
     direct: bool
-    stamp_s: float
 
 
 def _segment_clear(
@@ -148,7 +145,6 @@ def find_route(
     p_W: NDArray[np.float64],
     goal_W: NDArray[np.float64],
     cfg: RouteConfig,
-    stamp_s: float,
 ) -> Route | None:
     """The shortest way from ``p_W`` to the goal plane x = ``goal_W[0]`` around ``seen``.
 
@@ -160,7 +156,6 @@ def find_route(
     goal_W : (3,) ndarray
         The goal aim point; its x is the goal plane, its y the goal line, metres.
     cfg : RouteConfig
-    stamp_s : float
 
     Returns
     -------
@@ -263,5 +258,4 @@ def find_route(
         length_m=length,
         aim_W=np.array([aim[0], aim[1], g[2]]),
         direct=direct,
-        stamp_s=float(stamp_s),
     )

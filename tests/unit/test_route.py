@@ -37,8 +37,8 @@ def _clear(seen: SeenMap, a, b, r: float) -> bool:
 
 
 def test_with_nothing_seen_the_route_is_the_straight_line_and_the_aim_the_goal() -> None:
-    r = find_route(_map(np.empty((0, 2))), START, GOAL, CFG, 1.0)
-    assert r is not None and r.direct and r.stamp_s == 1.0
+    r = find_route(_map(np.empty((0, 2))), START, GOAL, CFG)
+    assert r is not None and r.direct
     np.testing.assert_array_equal(r.aim_W, GOAL)
     # straight along +x on the grid: 20 m, to within a cell
     assert r.length_m == pytest.approx(20.0, abs=CFG.cell_m)
@@ -47,7 +47,7 @@ def test_with_nothing_seen_the_route_is_the_straight_line_and_the_aim_the_goal()
 
 def test_a_wall_across_the_line_is_passed_round_its_nearer_end() -> None:
     seen = _map(_wall(5.0, -3.0, 2.0))  # its +y end is the nearer one
-    r = find_route(seen, START, GOAL, CFG, 0.0)
+    r = find_route(seen, START, GOAL, CFG)
     assert r is not None and not r.direct
     # the way round the end at y = 2 + inflate_m, and back to the goal line (the
     # lateral cost pulls it there): the Euclidean lower bound, and the 8-connected
@@ -68,7 +68,7 @@ def test_a_wall_across_the_line_is_passed_round_its_nearer_end() -> None:
 
 def test_the_aim_is_at_most_lookahead_along_the_route() -> None:
     cfg = CFG.model_copy(update={"lookahead_m": 2.0})
-    r = find_route(_map(_wall(5.0, -3.0, 2.0)), START, GOAL, cfg, 0.0)
+    r = find_route(_map(_wall(5.0, -3.0, 2.0)), START, GOAL, cfg)
     assert r is not None and not r.direct
     assert np.linalg.norm(r.aim_W[:2] - START[:2]) <= 2.0 + 1e-9
 
@@ -76,7 +76,7 @@ def test_the_aim_is_at_most_lookahead_along_the_route() -> None:
 def test_returns_outside_the_band_are_not_mapped() -> None:
     above = _map(_wall(5.0, -3.0, 3.0), z=Z + CFG.band_m + 0.05)
     assert len(above) == 0
-    r = find_route(above, START, GOAL, CFG, 0.0)
+    r = find_route(above, START, GOAL, CFG)
     assert r is not None and r.direct
 
 
@@ -88,7 +88,7 @@ def test_adding_nothing_new_returns_the_same_map() -> None:
 
 def test_a_start_inside_a_grown_return_routes_from_the_nearest_free_cell() -> None:
     seen = _map(_wall(0.3, -3.0, 3.0))  # 0.3 m in front: inside the 0.4 m inflation
-    r = find_route(seen, START, GOAL, CFG, 0.0)
+    r = find_route(seen, START, GOAL, CFG)
     assert r is not None and not r.direct
     np.testing.assert_array_equal(r.path_W[0], START[:2])
     assert np.linalg.norm(r.path_W[1] - START[:2]) <= CFG.inflate_m + 2 * CFG.cell_m
@@ -98,9 +98,9 @@ def test_a_start_inside_a_grown_return_routes_from_the_nearest_free_cell() -> No
 def test_a_vehicle_walled_in_has_no_route() -> None:
     a = np.linspace(0, 2 * np.pi, 400, endpoint=False)
     ring = np.column_stack([1.5 * np.cos(a), 1.5 * np.sin(a)])
-    assert find_route(_map(ring), START, GOAL, CFG, 0.0) is None
+    assert find_route(_map(ring), START, GOAL, CFG) is None
 
 
 def test_a_goal_beyond_the_grid_limit_is_a_clear_error() -> None:
     with pytest.raises(PlanningError, match="raise planner.route.cell_m"):
-        find_route(_map(np.empty((0, 2))), START, np.array([500.0, 0.0, Z]), CFG, 0.0)
+        find_route(_map(np.empty((0, 2))), START, np.array([500.0, 0.0, Z]), CFG)
