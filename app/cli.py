@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--curve", action="store_true", help="require CurveZMQ even on loopback (implied by --keys)")
     r.add_argument("--abort-policy", choices=["hold", "land", "return"], default=None,
                    help="what abort does after leaving offboard (default: the mission's operator.abort_policy, land)")
+    r.add_argument("--planner-in", choices=["auto", "process", "thread"], default="auto",
+                   help="where the mission's step (the planner) runs: its own lower-priority process, or a"
+                   " worker thread beside the streamer (default auto: a process on 4 or more CPU cores)")
 
     for name, text in (("status", "show the running flight's state"), ("arm", "arm a flight waiting for it"),
                        ("abort", "abort the running flight (out of offboard, then the abort policy)"),
@@ -108,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
     b.add_argument("--spin-ms", type=float, default=None, metavar="MS",
                    help="stream only: busy-wait the last MS milliseconds before each setpoint deadline")
+    b.add_argument("--planner-in", choices=["process", "thread"], default=None,
+                   help="stream only: the planner in its own process (default) or a worker thread")
 
     s = sub.add_parser("sim", help="the simulator: fake PX4 (MAVLink/UDP) + depth camera (ZMQ)")
     s.add_argument("sim_mode", nargs="?", choices=["camera"],
@@ -178,6 +183,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                 keys_dir=args.keys,
                 curve=args.curve,
                 abort_policy=args.abort_policy,
+                planner_in=args.planner_in,
             )
         )
     if args.command in ("status", "arm", "abort", "land"):
@@ -215,6 +221,10 @@ def _dispatch(args: argparse.Namespace) -> int:
             if not (math.isfinite(args.spin_ms) and 0.0 <= args.spin_ms <= 20.0):
                 raise UsageError(f"--spin-ms must be between 0 and 20 ms, got {args.spin_ms}")
             kwargs["spin_s"] = args.spin_ms / 1000.0
+        if args.planner_in is not None:
+            if args.what != "stream":
+                raise UsageError("--planner-in applies to 'bench stream' only")
+            kwargs["step_in"] = args.planner_in
         result = _load(BENCHES[args.what])(**kwargs)
         _print_result(result, args.json)
         return 0

@@ -27,7 +27,7 @@ from typing import Any, Callable, TextIO
 from app.config import load_mission, load_world
 from app.errors import DepthpilotError, UsageError
 
-__all__ = ["RunArgs", "run_command", "SimProcess", "free_port"]
+__all__ = ["RunArgs", "run_command", "SimProcess", "free_port", "planner_placement"]
 
 READY_PREFIX = "depthpilot-sim ready "
 
@@ -49,6 +49,30 @@ class RunArgs:
     keys_dir: str | None = None
     curve: bool = False
     abort_policy: str | None = None
+    planner_in: str = "auto"  # auto, process or thread: see planner_placement
+
+
+# with fewer cores the mission's process competes for the CPU with the streamer's
+# (and, on a development machine, with the simulator): measured on 2 cores, the
+# setpoint jitter p99 of `depthpilot run` was 9-11 ms with the planner in a thread
+# and 14-18 ms with it in a process (docs/results.md, "Setpoint timing")
+PROCESS_MIN_CPUS = 4
+
+
+def planner_placement(choice: str, cpus: int | None = None) -> str:
+    """Where the mission's step runs: ``process`` or ``thread`` (``auto``: by core count).
+
+    Raises
+    ------
+    UsageError
+        ``choice`` is not auto, process or thread.
+    """
+    if choice in ("process", "thread"):
+        return choice
+    if choice != "auto":
+        raise UsageError(f"--planner-in must be auto, process or thread, not {choice!r}")
+    n = os.cpu_count() if cpus is None else cpus
+    return "process" if (n or 1) >= PROCESS_MIN_CPUS else "thread"
 
 
 def _operator_config(base: Any, args: RunArgs) -> Any:
@@ -220,6 +244,7 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     from app.runtime.operator import ControlServer, serve_during, server_keys_for
 
     cfg = load_mission(args.mission)
+    step_in = planner_placement(args.planner_in)
     if args.world is not None:
         cfg = cfg.model_copy(update={"world": load_world(args.world)})
     operator_cfg = _operator_config(cfg.operator, args)
@@ -260,7 +285,8 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         vehicle = MavsdkVehicle(connect)
         wait_arm = args.wait_arm if args.wait_arm is not None else args.connect is not None
         supervisor = Supervisor(
-            cfg, vehicle, depth, flight_log, progress, wait_arm=wait_arm, abort_policy=operator_cfg.abort_policy
+            cfg, vehicle, depth, flight_log, progress, wait_arm=wait_arm, abort_policy=operator_cfg.abort_policy,
+            step_in=step_in,
         )
         # a run of the built-in simulator moves to a free port when the default is taken
         fallback = "tcp://127.0.0.1:*" if sim is not None and args.control is None and control_keys is None else None
@@ -285,9 +311,12 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
             sim_status = sim.stop()
         flight_log.close()
     result = _result_json(cfg, report, sim_status, run_dir)
+    result["planner_in"] = supervisor.step_in
     if supervisor.step_ms:
         steps = sorted(supervisor.step_ms)
         result["mission_step_p99_ms"] = round(steps[min(len(steps) - 1, int(0.99 * len(steps)))], 3)
+        compute = sorted(supervisor.step_compute_ms)
+        result["mission_compute_p99_ms"] = round(compute[min(len(compute) - 1, int(0.99 * len(compute)))], 3)
     try:
         result["setpoint_jitter_p99_ms"] = round(supervisor.streamer.jitter()["period_jitter_p99_ms"], 3)
     except DepthpilotError:

@@ -12,9 +12,10 @@ Three processes, as in flight:
   1 m/s, and publishes them on ZMQ in the wire format.
 * **this process**: the real runtime path: :class:`MavsdkVehicle` (mavsdk 4) ->
   :class:`SetpointStreamer` at T_s, fed by the hybrid planner stepped on every depth
-  frame received by :class:`ZmqDepthSource`, the planner in the event loop's default
-  executor (as the supervisor runs it). The planner's vehicle state is the frame's
-  pose at capture moving at 1 m/s (the receiver has no physics).
+  frame received by :class:`ZmqDepthSource`, the planner in a process of its own
+  (as the supervisor runs it; ``--planner-in thread``: in a worker thread, as it
+  ran before). The planner's vehicle state is the frame's pose at capture moving at
+  1 m/s (the receiver has no physics).
 
 Jitter is ``|period - T_s|`` between consecutive setpoints as received. MAVSDK
 re-sends the last setpoint itself when none came for 50 ms; such re-sends are
@@ -199,71 +200,111 @@ def _spawn(args: list[str]) -> subprocess.Popen[str]:
     return proc
 
 
+class PlanLoad:
+    """The bench's load: the hybrid planner stepped on every frame, as a mission is.
+
+    A stepper's mission (app/runtime/worker.py): ``step(state, obs)`` plans from the
+    frame's pose at capture moving at 1 m/s (the receiver has no physics) and starts
+    over toward the goal whenever an outcome is reached; its commands are the patch
+    (or nothing).
+    """
+
+    def __init__(self, t_s_s: float) -> None:
+        from app.config import PlannerConfig, ShieldConfig, VehicleConfig
+        from app.perception.camera import CameraModel
+        from app.planning.hybrid import HybridPlanner
+        from app.planning.protocol import Goal
+
+        vcfg = VehicleConfig()
+        self.planner = HybridPlanner(PlannerConfig(t_s_s=t_s_s), CameraModel.from_config(vcfg.camera), ShieldConfig())
+        self.goal = Goal(20.0, 0.0, 1.5)
+
+    def initial_state(self) -> Any:
+        return None
+
+    def step(self, state: Any, obs: Any) -> tuple[Any, tuple[Any, ...]]:
+        from app.state import VehicleState
+
+        frame = obs.frame
+        if frame is None:
+            return state, ()
+        vs = VehicleState(
+            stamp_s=obs.t_s,
+            p_W=frame.p_WB_W.copy(),
+            v_W=np.array([1.0, 0.0, 0.0]),
+            R_WB=frame.R_WB.copy(),
+            armed=True,
+            link_up=True,
+        )
+        if state is None:
+            state = self.planner.initial_state(vs, self.goal)
+        state, patch, _ = self.planner.step(state, vs, frame, obs.queue_end)
+        if state.outcome.name != "RUNNING":
+            state = None  # start over toward the goal: this is a load, not a mission
+        return state, (() if patch is None else (patch,))
+
+
+def _plan_load(t_s_s: float) -> PlanLoad:
+    return PlanLoad(t_s_s)
+
+
 async def _fly(
-    mavlink_url: str, depth_url: str, duration_s: float, t_s_s: float, spin_s: float, plan: bool
+    mavlink_url: str, depth_url: str, duration_s: float, t_s_s: float, spin_s: float, plan: bool, step_in: str
 ) -> dict[str, Any]:
-    from app.config import PlannerConfig, ShieldConfig, VehicleConfig
-    from app.perception.camera import CameraModel
-    from app.planning.hybrid import HybridPlanner
-    from app.planning.protocol import Goal
+    from functools import partial
+
+    from app.config import PlannerConfig
+    from app.missions.base import Observation
     from app.runtime.depth import ZmqDepthSource
     from app.runtime.streamer import SetpointStreamer, TrajectoryQueue, hold_sample
     from app.runtime.vehicle import MavsdkVehicle
+    from app.runtime.worker import ProcessStepper, ThreadStepper
     from app.state import VehicleState
 
-    vcfg = VehicleConfig()
     pcfg = PlannerConfig(t_s_s=t_s_s)
-    camera = CameraModel.from_config(vcfg.camera)
-    planner = HybridPlanner(pcfg, camera, ShieldConfig())
-    goal = Goal(20.0, 0.0, 1.5)
-
+    stepper = ProcessStepper(partial(_plan_load, t_s_s)) if step_in == "process" else ThreadStepper(PlanLoad(t_s_s))
     vehicle = MavsdkVehicle(mavlink_url, connect_timeout_s=15.0)
     depth = ZmqDepthSource(depth_url)
+    await stepper.start()
     await vehicle.connect()
     await depth.start()
-    loop = asyncio.get_running_loop()
     queue = TrajectoryQueue()
     streamer = SetpointStreamer(vehicle, queue, t_s_s, pcfg.limits.a_max_m_s2, spin_s=spin_s)
     p0 = np.array([0.0, 0.0, 1.5])
     step_ms: list[float] = []
+    compute_ms: list[float] = []
     patches = 0
     stream_task = asyncio.create_task(streamer.run(hold_sample(time.monotonic(), p0, 0.0)))
     try:
-        state = None
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
             frame = await depth.next_frame(timeout_s=1.0)
             if frame is None or not plan:
                 continue
-            vs = VehicleState(
-                stamp_s=time.monotonic(),
-                p_W=frame.p_WB_W.copy(),
-                v_W=np.array([1.0, 0.0, 0.0]),
-                R_WB=frame.R_WB.copy(),
-                armed=True,
-                link_up=True,
-            )
-            if state is None:
-                state = planner.initial_state(vs, goal)
             t0 = time.perf_counter()
-            state, patch, _ = await loop.run_in_executor(
-                None, planner.step, state, vs, frame, queue.end_sample()
-            )
+            obs = Observation(time.monotonic(), VehicleState(), frame, queue.end_sample())
+            reply = await stepper.step(obs)
             step_ms.append((time.perf_counter() - t0) * 1e3)
-            if patch is not None:
+            compute_ms.append(reply.compute_ms)
+            for patch in reply.commands:
                 queue.push(patch)
                 patches += 1
-            if state.outcome.name != "RUNNING":
-                state = None  # start over toward the goal: this is a load, not a mission
     finally:
         stream_task.cancel()
         try:
             await stream_task
         except asyncio.CancelledError:
             pass
-        await depth.close()
+        # the link first: MAVSDK re-sends the last setpoint by itself while it is
+        # open, and those re-sends are not the streamer's
         await vehicle.close()
+        await stepper.close()
+        await depth.close()
     st = streamer.stats
+
+    def pct(xs: list[float], q: float) -> float | None:
+        return float(np.percentile(xs, q)) if xs else None
+
     return {
         "send": streamer.jitter(),
         "sent": vehicle.setpoints_sent,
@@ -273,8 +314,10 @@ async def _fly(
         "missed_ticks": st.missed_ticks,
         "patches": patches,
         "planner_steps": len(step_ms),
-        "planner_step_p50_ms": float(np.percentile(step_ms, 50)) if step_ms else None,
-        "planner_step_p99_ms": float(np.percentile(step_ms, 99)) if step_ms else None,
+        "planner_step_p50_ms": pct(compute_ms, 50),
+        "planner_step_p99_ms": pct(compute_ms, 99),
+        "planner_roundtrip_p50_ms": pct(step_ms, 50),
+        "planner_roundtrip_p99_ms": pct(step_ms, 99),
         "depth_frames_accepted": depth.stats.accepted,
         "depth_frames_superseded": depth.stats.superseded,
         "depth_frames_stale": depth.stats.stale,
@@ -283,7 +326,11 @@ async def _fly(
 
 
 def run(
-    quick: bool = False, switch_interval_s: float = 0.0005, spin_s: float = 0.0, plan: bool = True
+    quick: bool = False,
+    switch_interval_s: float = 0.0005,
+    spin_s: float = 0.0,
+    plan: bool = True,
+    step_in: str = "process",
 ) -> dict[str, Any]:
     """Measure the setpoint stream at the receiver while planning on 30 Hz depth.
 
@@ -300,7 +347,13 @@ def run(
     plan : bool
         Run the planner on the frames (False: depth is received, nothing planned;
         the baseline that shows what planning costs the stream).
+    step_in : {"process", "thread"}
+        Where the planner runs, as the supervisor's ``step_in``: its own process at a
+        lower priority (the runtime's default), or a worker thread of the streamer's
+        process (what the stream suffered before).
     """
+    if step_in not in ("process", "thread"):
+        raise DepthpilotError(f"step_in must be 'process' or 'thread', not {step_in!r}")
     from app.runtime.streamer import jitter_summary
 
     duration_s = 5.0 if quick else 20.0
@@ -314,7 +367,9 @@ def run(
     try:
         camera = _spawn(["camera", "--url", depth_url])
         sys.setswitchinterval(switch_interval_s)
-        flown = asyncio.run(_fly(f"udpin://127.0.0.1:{udp_port}", depth_url, duration_s, t_s_s, spin_s, plan))
+        flown = asyncio.run(
+            _fly(f"udpin://127.0.0.1:{udp_port}", depth_url, duration_s, t_s_s, spin_s, plan, step_in)
+        )
     finally:
         sys.setswitchinterval(old_interval)
         if camera is not None:
@@ -347,6 +402,7 @@ def run(
         "switch_interval_ms": switch_interval_s * 1e3,
         "spin_ms": spin_s * 1e3,
         "planning": plan,
+        "planner_in": step_in,
         **flown,
         "target": "jitter p99 <= 2 ms and max gap <= 3 T_s",
         "target_met": bool(target_ok),
@@ -367,12 +423,13 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--switch-interval-ms", type=float, default=0.5)
     b.add_argument("--spin-ms", type=float, default=0.0)
     b.add_argument("--no-plan", action="store_true")
+    b.add_argument("--planner-in", choices=("process", "thread"), default="process")
     args = p.parse_args(argv)
     if args.what == "receiver":
         return receiver_main(args.port)
     if args.what == "camera":
         return camera_main(args.url, args.rate_hz)
-    print(json.dumps(run(args.quick, args.switch_interval_ms * 1e-3, args.spin_ms * 1e-3, not args.no_plan)))
+    print(json.dumps(run(args.quick, args.switch_interval_ms * 1e-3, args.spin_ms * 1e-3, not args.no_plan, args.planner_in)))
     return 0
 
 

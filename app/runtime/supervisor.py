@@ -28,6 +28,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Callable, Coroutine, Mapping, Protocol
 
 import numpy as np
@@ -55,9 +56,15 @@ from app.runtime.failsafe import FailsafeAction, FailsafeInputs, FailsafeMonitor
 from app.runtime.geofence import Geofence
 from app.runtime.protocols import DepthSource, VehicleLink
 from app.runtime.streamer import SetpointStreamer, TrajectoryQueue, hold_sample
+from app.runtime.worker import ProcessStepper, Stepper, ThreadStepper
 from app.state import FlightMode, LandedState
 
 __all__ = ["FlightLogSink", "RunReport", "Supervisor"]
+
+
+def _same(mission: Any) -> Any:
+    """The mission itself (a picklable factory for the mission's process)."""
+    return mission
 
 
 def _first_error(exc: BaseException) -> BaseException:
@@ -138,6 +145,14 @@ class Supervisor:
         ``operator.abort_policy``.
     mission : Mission, optional
         The state machine to fly instead of ``make_mission(mission_cfg)`` (benches).
+    step_in : {"thread", "process"}
+        Where the mission's step (the planner) runs: a worker thread of this process
+        (the streamer may then wait for the interpreter lock while numpy or scipy
+        computes), or a child process at a lower priority (app/runtime/worker.py; the
+        mission must be picklable) that competes for the CPU instead, which pays on
+        a computer with cores to spare (`depthpilot run --planner-in`).
+    step_nice : int
+        Niceness added to the mission's process.
 
     Operator control (app/runtime/operator.py calls these from the event loop): the
     flight runs as a task; an abort cancels it in any phase, stops the streamer and
@@ -161,6 +176,8 @@ class Supervisor:
         wait_arm: bool = False,
         abort_policy: AbortPolicy | None = None,
         mission: Any = None,
+        step_in: str = "thread",
+        step_nice: int = 5,
     ) -> None:
         self.cfg = mission_cfg
         self.vehicle = vehicle
@@ -192,11 +209,19 @@ class Supervisor:
             sink, self.queue, planner.t_s_s, planner.limits.a_max_m_s2, clock=clock,
             fence=Geofence.from_mission(mission_cfg),
         )
-        self.mission = mission if mission is not None else make_mission(mission_cfg)
+        if step_in == "thread":
+            self.stepper: Stepper = ThreadStepper(mission if mission is not None else make_mission(mission_cfg))
+        elif step_in == "process":
+            factory = partial(_same, mission) if mission is not None else partial(make_mission, mission_cfg)
+            self.stepper = ProcessStepper(factory, nice=step_nice)
+        else:
+            raise DepthpilotError(f"step_in must be 'process' or 'thread', not {step_in!r}")
+        self.step_in = step_in
         self._stream_task: asyncio.Task[None] | None = None
         self._tg: asyncio.TaskGroup | None = None
         self._offboard = False
-        self.step_ms: list[float] = []
+        self.step_ms: list[float] = []  # each step as the mission loop waited for it
+        self.step_compute_ms: list[float] = []  # the step itself
         self._last_progress_s = -math.inf
         self._phase = "preflight"
         self._last_logged_telemetry_s = -math.inf
@@ -268,6 +293,7 @@ class Supervisor:
         finally:
             self.loop_watchdog.stop()
             await self._stop_streaming()
+            await self.stepper.close()
             if self.depth is not None:
                 await self.depth.close()
             sys.setswitchinterval(switch_interval)
@@ -285,25 +311,25 @@ class Supervisor:
         return finish
 
     async def _mission_loop(self) -> Finish:
-        state = self.mission.initial_state()
         period_s = 1.0 / self.tick_hz
         next_tick = self.clock()
         while True:
             obs = self._observe()
             self._log_observation(obs)
             t_step = time.perf_counter()
-            # the pure step (planning, gate detection) runs in a worker thread so the
-            # streamer's deadlines are served while it computes; with the switch
-            # interval lowered it can hold the interpreter for at most ~0.5 ms
-            state, commands = await asyncio.to_thread(self.mission.step, state, obs)
+            # the pure step (planning, gate detection) runs in the mission's process
+            # (or a worker thread) so the streamer's deadlines are served meanwhile
+            reply = await self.stepper.step(obs)
             self.step_ms.append((time.perf_counter() - t_step) * 1e3)
+            self.step_compute_ms.append(reply.compute_ms)
             if len(self.step_ms) > 100_000:
                 del self.step_ms[:50_000]
-            for cmd in commands:
+                del self.step_compute_ms[:50_000]
+            for cmd in reply.commands:
                 finish = await self._execute(cmd)
                 if finish is not None:
                     return finish
-            self._report_progress(state, obs)
+            self._report_progress(reply.phase, reply.describe, obs)
             next_tick += period_s
             delay = next_tick - self.clock()
             if delay < 0:
@@ -387,16 +413,12 @@ class Supervisor:
             }
         return out
 
-    def _report_progress(self, state: Any, obs: Observation) -> None:
-        phase = getattr(getattr(state, "phase", None), "value", "?")
+    def _report_progress(self, phase: str | None, extra: str, obs: Observation) -> None:
+        phase = phase or "?"
         if phase != self._phase or obs.t_s - self._last_progress_s >= 1.0:
             self._phase = phase
             self._last_progress_s = obs.t_s
             p = obs.vehicle.p_W
-            extra = ""
-            describe = getattr(self.mission, "describe", None)
-            if callable(describe):
-                extra = describe(state, obs)
             self.progress(
                 f"t={obs.t_s - self._t_first(obs):6.1f}s phase={phase:<9} "
                 f"mode={obs.vehicle.flight_mode.value:<8} p=({p[0]:5.1f},{p[1]:5.1f},{p[2]:4.1f}) m"
@@ -412,12 +434,15 @@ class Supervisor:
 
     async def _preflight_and_fly(self) -> Finish:
         """Connect, check health, wait for the operator's arm when asked, then fly."""
-        self._phase = "connecting"
-        await self.vehicle.connect()
-        self._phase = "preflight_checks"
-        self.progress("autopilot connected; waiting for health")
-        await self.vehicle.wait_ready()
-        self.progress("vehicle healthy")
+        async with asyncio.TaskGroup() as tg:
+            # the mission's process imports and builds the planner while we connect
+            tg.create_task(self.stepper.start(), name="mission-process")
+            self._phase = "connecting"
+            await self.vehicle.connect()
+            self._phase = "preflight_checks"
+            self.progress("autopilot connected; waiting for health")
+            await self.vehicle.wait_ready()
+            self.progress("vehicle healthy")
         if self.depth is not None:
             await self.depth.start()
         if self.wait_arm:

@@ -50,10 +50,13 @@ def test_figure_eight_is_tracked_with_compensation(tmp_path: Path) -> None:
     assert {"setpoint", "telemetry", "trajectory", "event"} <= kinds
 
 
-def test_square_gates_passes_every_gate_without_touching_a_frame(tmp_path: Path) -> None:
-    code, result, err = run_mission(ROOT / "missions" / "square_gates.yaml", tmp_path)
+@pytest.mark.parametrize("planner_in", ["thread", "process"])
+def test_square_gates_passes_every_gate_without_touching_a_frame(tmp_path: Path, planner_in: str) -> None:
+    # the gate detector sees every depth frame: in its own process, over the pipe
+    code, result, err = run_mission(ROOT / "missions" / "square_gates.yaml", tmp_path, "--planner-in", planner_in)
     assert result["outcome"] == "success", err[-3000:]
     assert code == 0
+    assert result["planner_in"] == planner_in
     assert result["gates_passed"] == result["gates_total"] == 3
     assert result["collisions"] == 0
     assert result["min_clearance_m"] > 0.0
