@@ -111,8 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
     b.add_argument("--spin-ms", type=float, default=None, metavar="MS",
                    help="stream only: busy-wait the last MS milliseconds before each setpoint deadline")
-    b.add_argument("--planner-in", choices=["process", "thread"], default=None,
-                   help="stream only: the planner in its own process (default) or a worker thread")
+    b.add_argument("--planner-in", choices=["auto", "process", "thread"], default=None,
+                   help="stream only: the planner in its own process or a worker thread (default auto, as run)")
 
     s = sub.add_parser("sim", help="the simulator: fake PX4 (MAVLink/UDP) + depth camera (ZMQ)")
     s.add_argument("sim_mode", nargs="?", choices=["camera"],

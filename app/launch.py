@@ -55,8 +55,16 @@ class RunArgs:
 # with fewer cores the mission's process competes for the CPU with the streamer's
 # (and, on a development machine, with the simulator): measured on 2 cores, the
 # setpoint jitter p99 of `depthpilot run` was 9-11 ms with the planner in a thread
-# and 14-18 ms with it in a process (docs/results.md, "Setpoint timing")
+# and 14-18 ms with it in a process (README, Limits)
 PROCESS_MIN_CPUS = 4
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on (its affinity, e.g. under taskset or a cpuset)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not on Linux
+        return max(1, os.cpu_count() or 1)
 
 
 def planner_placement(choice: str, cpus: int | None = None) -> str:
@@ -71,8 +79,8 @@ def planner_placement(choice: str, cpus: int | None = None) -> str:
         return choice
     if choice != "auto":
         raise UsageError(f"--planner-in must be auto, process or thread, not {choice!r}")
-    n = os.cpu_count() if cpus is None else cpus
-    return "process" if (n or 1) >= PROCESS_MIN_CPUS else "thread"
+    n = usable_cpus() if cpus is None else cpus
+    return "process" if n >= PROCESS_MIN_CPUS else "thread"
 
 
 def _operator_config(base: Any, args: RunArgs) -> Any:

@@ -1,6 +1,6 @@
 """``depthpilot bench stream``: setpoint period jitter at the receiving autopilot.
 
-Three processes, as in flight:
+Four processes, as in flight:
 
 * **receiver** (``python -m app.bench.stream receiver``): a minimal MAVLink
   autopilot (pymavlink): it sends PX4 heartbeats so that MAVSDK finds it, and
@@ -12,10 +12,12 @@ Three processes, as in flight:
   1 m/s, and publishes them on ZMQ in the wire format.
 * **this process**: the real runtime path: :class:`MavsdkVehicle` (mavsdk 4) ->
   :class:`SetpointStreamer` at T_s, fed by the hybrid planner stepped on every depth
-  frame received by :class:`ZmqDepthSource`, the planner in a process of its own
-  (as the supervisor runs it; ``--planner-in thread``: in a worker thread, as it
-  ran before). The planner's vehicle state is the frame's pose at capture moving at
-  1 m/s (the receiver has no physics).
+  frame received by :class:`ZmqDepthSource`.
+* **the planner's process** (app/runtime/worker.py) with ``--planner-in process``;
+  with ``--planner-in thread`` the planner runs in a worker thread of this process
+  instead. The default is where ``depthpilot run`` puts it (``auto``: the process
+  on 4 or more cores). The planner's vehicle state is the frame's pose at capture
+  moving at 1 m/s (the receiver has no physics).
 
 Jitter is ``|period - T_s|`` between consecutive setpoints as received. MAVSDK
 re-sends the last setpoint itself when none came for 50 ms; such re-sends are
@@ -265,17 +267,18 @@ async def _fly(
     stepper = ProcessStepper(partial(_plan_load, t_s_s)) if step_in == "process" else ThreadStepper(PlanLoad(t_s_s))
     vehicle = MavsdkVehicle(mavlink_url, connect_timeout_s=15.0)
     depth = ZmqDepthSource(depth_url)
-    await stepper.start()
-    await vehicle.connect()
-    await depth.start()
     queue = TrajectoryQueue()
     streamer = SetpointStreamer(vehicle, queue, t_s_s, pcfg.limits.a_max_m_s2, spin_s=spin_s)
     p0 = np.array([0.0, 0.0, 1.5])
     step_ms: list[float] = []
     compute_ms: list[float] = []
     patches = 0
-    stream_task = asyncio.create_task(streamer.run(hold_sample(time.monotonic(), p0, 0.0)))
+    stream_task: asyncio.Task[None] | None = None
     try:
+        await stepper.start()
+        await vehicle.connect()
+        await depth.start()
+        stream_task = asyncio.create_task(streamer.run(hold_sample(time.monotonic(), p0, 0.0)))
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
             frame = await depth.next_frame(timeout_s=1.0)
@@ -290,11 +293,12 @@ async def _fly(
                 queue.push(patch)
                 patches += 1
     finally:
-        stream_task.cancel()
-        try:
-            await stream_task
-        except asyncio.CancelledError:
-            pass
+        if stream_task is not None:
+            stream_task.cancel()
+            try:
+                await stream_task
+            except asyncio.CancelledError:
+                pass
         # the link first: MAVSDK re-sends the last setpoint by itself while it is
         # open, and those re-sends are not the streamer's
         await vehicle.close()
@@ -330,7 +334,7 @@ def run(
     switch_interval_s: float = 0.0005,
     spin_s: float = 0.0,
     plan: bool = True,
-    step_in: str = "process",
+    step_in: str = "auto",
 ) -> dict[str, Any]:
     """Measure the setpoint stream at the receiver while planning on 30 Hz depth.
 
@@ -347,13 +351,16 @@ def run(
     plan : bool
         Run the planner on the frames (False: depth is received, nothing planned;
         the baseline that shows what planning costs the stream).
-    step_in : {"process", "thread"}
-        Where the planner runs, as the supervisor's ``step_in``: its own process at a
-        lower priority (the runtime's default), or a worker thread of the streamer's
-        process (what the stream suffered before).
+    step_in : {"auto", "process", "thread"}
+        Where the planner runs, as ``depthpilot run --planner-in``: its own process
+        at a lower priority, or a worker thread of the streamer's process.
+        ``planner_step_*`` is the step's own compute time (in the planner's process
+        or thread); ``planner_roundtrip_*`` adds what the loop waits for it (pipe and
+        scheduling).
     """
-    if step_in not in ("process", "thread"):
-        raise DepthpilotError(f"step_in must be 'process' or 'thread', not {step_in!r}")
+    from app.launch import planner_placement
+
+    step_in = planner_placement(step_in)
     from app.runtime.streamer import jitter_summary
 
     duration_s = 5.0 if quick else 20.0
@@ -423,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--switch-interval-ms", type=float, default=0.5)
     b.add_argument("--spin-ms", type=float, default=0.0)
     b.add_argument("--no-plan", action="store_true")
-    b.add_argument("--planner-in", choices=("process", "thread"), default="process")
+    b.add_argument("--planner-in", choices=("auto", "process", "thread"), default="auto")
     args = p.parse_args(argv)
     if args.what == "receiver":
         return receiver_main(args.port)

@@ -212,7 +212,11 @@ class Supervisor:
         if step_in == "thread":
             self.stepper: Stepper = ThreadStepper(mission if mission is not None else make_mission(mission_cfg))
         elif step_in == "process":
-            factory = partial(_same, mission) if mission is not None else partial(make_mission, mission_cfg)
+            if mission is None:
+                make_mission(mission_cfg)  # a mission that cannot be built fails here, before anything starts
+                factory = partial(make_mission, mission_cfg)
+            else:
+                factory = partial(_same, mission)
             self.stepper = ProcessStepper(factory, nice=step_nice)
         else:
             raise DepthpilotError(f"step_in must be 'process' or 'thread', not {step_in!r}")

@@ -15,7 +15,9 @@ The child holds the mission object and its state; the supervisor sends each
 is sent as a reference to the last one.
 
 Both steppers have the same interface: :class:`ThreadStepper` runs the step in a
-worker thread of this process (tests, and missions that cannot be pickled).
+worker thread of this process (the supervisor's default, what ``depthpilot run``
+picks on fewer than 4 cores, and the only choice for a mission that cannot be
+pickled).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import logging
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
 import time
 import traceback
@@ -123,6 +126,9 @@ class ThreadStepper:
 
 def _child_main(conn: Connection, factory: Callable[[], Any], nice: int) -> None:
     """The child: build the mission, then answer step requests until the pipe closes."""
+    # Ctrl-C reaches the whole process group: the parent makes the safe stop and
+    # then closes the pipe, which ends the child; an interrupt here would only race it
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if nice > 0:
         try:
             os.nice(nice)
@@ -130,7 +136,7 @@ def _child_main(conn: Connection, factory: Callable[[], Any], nice: int) -> None
             pass
     try:
         core = _Core(factory())
-    except BaseException as exc:  # the parent reports it; nothing flies yet
+    except Exception as exc:  # the parent reports it; nothing flies yet
         conn.send(("error", _portable(exc)))
         return
     conn.send(("ready", os.getpid()))
@@ -149,11 +155,15 @@ def _child_main(conn: Connection, factory: Callable[[], Any], nice: int) -> None
             frame = obs.frame
         try:
             reply: Any = ("ok", core.step(obs))
-        except BaseException as exc:
+        except Exception as exc:
             reply = ("error", _portable(exc))
         try:
-            conn.send(reply)
-        except (EOFError, OSError, BrokenPipeError):
+            data = pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception as exc:  # a command that cannot cross: say so, do not die
+            data = pickle.dumps(("error", StepperError(f"the mission's reply cannot be sent: {type(exc).__name__}: {exc}")))
+        try:
+            conn.send_bytes(data)
+        except (EOFError, OSError):
             return
 
 
@@ -209,15 +219,28 @@ class ProcessStepper:
         """Spawn the child and wait until it has built the mission."""
         if self._proc is not None:
             return
+        self._last_frame = None  # a new child has no frame yet
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe(duplex=True)
         proc = ctx.Process(
             target=_child_main, args=(child, self._factory, self._nice), name="depthpilot-mission", daemon=True
         )
-        proc.start()
+        # the child inherits an ignored SIGINT through exec, so a Ctrl-C during its
+        # imports does not print a traceback either (see _child_main)
+        main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            proc.start()
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
         child.close()
         self._proc, self._conn = proc, parent
-        kind, payload = await asyncio.to_thread(self._receive, self._start_timeout_s, "start")
+        try:
+            kind, payload = await asyncio.to_thread(self._receive, parent, self._start_timeout_s, "start")
+        except BaseException:
+            await self.close()
+            raise
         if kind == "error":
             await self.close()
             if isinstance(payload, DepthpilotError):
@@ -235,6 +258,9 @@ class ProcessStepper:
             wire = replace(obs, frame=_SAME_FRAME)  # type: ignore[arg-type]
         else:
             wire = obs
+        # unknown until the reply is in: a step that fails or is cancelled halfway
+        # leaves the next one to send its frame again
+        self._last_frame = None
         kind, payload = await asyncio.to_thread(self._roundtrip, wire)
         self._last_frame = frame
         if kind == "error":
@@ -248,13 +274,24 @@ class ProcessStepper:
                 raise StepperError("the mission process is not running")
             try:
                 conn.send(wire)
+                return self._receive(conn, self._step_timeout_s, "step")
+            except StepperError:
+                # a late reply would answer the next request: this child is done
+                self._kill()
+                raise
             except (OSError, EOFError) as err:
+                self._kill()
                 raise StepperError(f"the mission process is gone ({err})") from None
-            return self._receive(self._step_timeout_s, "step")
 
-    def _receive(self, timeout_s: float, what: str) -> tuple[str, Any]:
-        conn = self._conn
-        assert conn is not None
+    def _kill(self) -> None:
+        proc, self._proc = self._proc, None
+        conn, self._conn = self._conn, None
+        if proc is not None and proc.is_alive():
+            proc.terminate()
+        if conn is not None:
+            conn.close()
+
+    def _receive(self, conn: Connection, timeout_s: float, what: str) -> tuple[str, Any]:
         try:
             if not conn.poll(timeout_s):
                 raise StepperError(f"the mission process did not answer a {what} within {timeout_s:g} s")
@@ -264,16 +301,33 @@ class ProcessStepper:
             raise StepperError(f"the mission process ended unexpectedly (exit code {code})") from None
 
     async def close(self) -> None:
-        """End the child: close the pipe (it exits), then terminate it if it lingers."""
+        """End the child, then close the pipe.
+
+        The child ends first (asked by a ``None`` request, terminated if it lingers),
+        so a round trip still waiting in a thread sees the pipe's end, not a closed
+        descriptor.
+        """
         conn, proc = self._conn, self._proc
         self._conn, self._proc = None, None
-        if conn is not None:
-            try:
-                conn.close()
-            except OSError:
-                pass
+        self._last_frame = None
         if proc is not None:
+            if self._lock.locked():
+                proc.terminate()  # mid-step: its answer is no longer wanted
+            elif conn is not None:
+                try:
+                    conn.send(None)
+                except (OSError, EOFError):
+                    pass
             await asyncio.to_thread(proc.join, 3.0)
             if proc.is_alive():
                 proc.terminate()
                 await asyncio.to_thread(proc.join, 3.0)
+        if conn is not None:
+            got = await asyncio.to_thread(self._lock.acquire, True, 3.0)
+            try:
+                conn.close()
+            except OSError:
+                pass
+            finally:
+                if got:
+                    self._lock.release()

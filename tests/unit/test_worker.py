@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 from functools import partial
 
@@ -41,6 +42,8 @@ class CountingMission:
             raise PlanningError("the vehicle is behind the start")
         if obs.vehicle.p_W[0] > 1e6:
             os._exit(3)  # the process dies, as a crash would
+        if obs.vehicle.p_W[0] == 5.0:
+            time.sleep(3.0)  # a hung planner
         seq = -1 if obs.frame is None else obs.frame.seq
         depth = 0.0 if obs.frame is None else float(np.nansum(obs.frame.depth_m))
         state = CountState(state.steps + 1, state.frames_seen + (seq,), depth, Phase("counting"))
@@ -106,6 +109,19 @@ async def test_a_child_that_dies_is_a_clear_error() -> None:
     try:
         with pytest.raises(StepperError, match="ended unexpectedly"):
             await stepper.step(_obs(x=2e6))
+    finally:
+        await stepper.close()
+
+
+async def test_a_step_that_hangs_ends_the_child_and_later_steps_are_refused() -> None:
+    stepper = ProcessStepper(_counting, step_timeout_s=1.0)
+    await stepper.start()
+    try:
+        with pytest.raises(StepperError, match="did not answer a step within 1 s"):
+            await stepper.step(_obs(x=5.0))
+        # its late answer must never be taken for the next step's
+        with pytest.raises(StepperError, match="not running"):
+            await stepper.step(_obs())
     finally:
         await stepper.close()
 
