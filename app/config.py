@@ -337,6 +337,10 @@ class RouteConfig(_Model):
     # where on the goal plane the route may end: each metre from the goal line costs
     # this many metres of route
     lateral_weight: NonNegFloat = 0.5
+    # the aim's altitude moves toward the goal's at most this steeply from the start
+    # (degrees): well inside the camera's vertical half field of view (29 deg for
+    # 640x360 at 90 deg across), so the rollouts toward it stay in view
+    max_climb_deg: Annotated[float, Field(gt=0.0, le=80.0)] = 15.0
 
 
 class ApfConfig(_Model):

@@ -106,7 +106,8 @@ class Route:
     length_m : float
         The route's length plus its lateral cost on the plane, metres.
     aim_W : (3,) ndarray
-        Where the GOAL law aims, at the goal's altitude, metres in F_W.
+        Where the GOAL law aims, metres in F_W: at the goal's altitude, or as near
+        to it as ``max_climb_deg`` from the start allows.
     direct : bool
         The goal is in straight sight: the aim is the goal.
     """
@@ -253,9 +254,15 @@ def find_route(
                 break
             last = k
         aim, direct = path[min(last, len(path) - 1)], False
+    # why the climb is limited: a vehicle that escaped low toward an aim a metre
+    # ahead at the goal's altitude asks rollouts steeper than the camera's vertical
+    # field of view; they are all OUT_OF_VIEW, and it stays blocked where it is
+    z0 = float(np.asarray(p_W, dtype=float)[2])
+    rise = float(np.hypot(*(aim - p))) * math.tan(math.radians(cfg.max_climb_deg))
+    z_aim = z0 + float(np.clip(g[2] - z0, -rise, rise))
     return Route(
         path_W=path,
         length_m=length,
-        aim_W=np.array([aim[0], aim[1], g[2]]),
+        aim_W=np.array([aim[0], aim[1], z_aim]),
         direct=direct,
     )

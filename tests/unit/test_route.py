@@ -104,3 +104,23 @@ def test_a_vehicle_walled_in_has_no_route() -> None:
 def test_a_goal_beyond_the_grid_limit_is_a_clear_error() -> None:
     with pytest.raises(PlanningError, match="raise planner.route.cell_m"):
         find_route(_map(np.empty((0, 2))), START, np.array([500.0, 0.0, Z]), CFG)
+
+
+@pytest.mark.parametrize("z0, climb_deg", [(0.7, 15.0), (2.4, 15.0), (0.7, 30.0), (1.4, 15.0)])
+def test_the_aim_climbs_toward_the_goal_altitude_no_steeper_than_allowed(z0: float, climb_deg: float) -> None:
+    # a vehicle that escaped low (or high) just short of a wall's end: the aim, a
+    # metre or two ahead, is not at the goal's altitude but on the allowed slope
+    cfg = RouteConfig(max_climb_deg=climb_deg)
+    seen = _map(_wall(5.0, -3.0, 2.0))
+    start = np.array([4.0, 2.8, z0])
+    r = find_route(seen, start, GOAL, cfg)
+    assert r is not None
+    d = float(np.hypot(*(r.aim_W[:2] - start[:2])))
+    rise = d * math.tan(math.radians(climb_deg))
+    expected = z0 + float(np.clip(Z - z0, -rise, rise))
+    assert r.aim_W[2] == pytest.approx(expected)
+    assert abs(r.aim_W[2] - z0) <= rise + 1e-9
+    if abs(Z - z0) > rise:  # the slope binds: not at the goal's altitude yet, but toward it
+        assert abs(r.aim_W[2] - Z) < abs(z0 - Z)
+    else:
+        assert r.aim_W[2] == pytest.approx(Z)
