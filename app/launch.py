@@ -55,7 +55,7 @@ class RunArgs:
 # with fewer cores the mission's process competes for the CPU with the streamer's
 # (and, on a development machine, with the simulator): measured on 2 cores, the
 # setpoint jitter p99 of `depthpilot run` was 9-11 ms with the planner in a thread
-# and 14-18 ms with it in a process (README, Limits)
+# and 14-18 ms with it in a process (README, Known limits)
 PROCESS_MIN_CPUS = 4
 
 

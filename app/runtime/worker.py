@@ -286,8 +286,10 @@ class ProcessStepper:
     def _kill(self) -> None:
         proc, self._proc = self._proc, None
         conn, self._conn = self._conn, None
-        if proc is not None and proc.is_alive():
-            proc.terminate()
+        if proc is not None:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(1.0)  # reaped here, not left to the interpreter's exit
         if conn is not None:
             conn.close()
 
@@ -297,7 +299,10 @@ class ProcessStepper:
                 raise StepperError(f"the mission process did not answer a {what} within {timeout_s:g} s")
             return conn.recv()  # type: ignore[no-any-return]
         except (EOFError, OSError):
-            code = None if self._proc is None else self._proc.exitcode
+            proc = self._proc
+            if proc is not None:
+                proc.join(0.5)  # so that its exit code is known
+            code = None if proc is None else proc.exitcode
             raise StepperError(f"the mission process ended unexpectedly (exit code {code})") from None
 
     async def close(self) -> None:

@@ -107,7 +107,7 @@ async def test_a_child_that_dies_is_a_clear_error() -> None:
     stepper = ProcessStepper(_counting)
     await stepper.start()
     try:
-        with pytest.raises(StepperError, match="ended unexpectedly"):
+        with pytest.raises(StepperError, match=r"ended unexpectedly \(exit code 3\)"):
             await stepper.step(_obs(x=2e6))
     finally:
         await stepper.close()
