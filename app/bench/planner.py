@@ -24,9 +24,9 @@ import numpy as np
 
 from app.config import CameraConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
+from app.perception.memory import frame_returns
 from app.planning.apf import ApfPlanner
 from app.planning.hybrid import HybridPlanner
-from app.perception.memory import frame_returns
 from app.planning.protocol import Goal, ModeSwitch
 from app.planning.route import SeenMap, find_route
 from app.planning.trajectory import TrajectorySample

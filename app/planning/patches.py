@@ -407,9 +407,11 @@ def check_rollouts(
     # the camera looks, as after a yaw scan turned it) stays within half a shield
     # sideways of where it starts, and is blind all the way
     half_x, half_y, half_z = 0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m
-    ahead_all = ((off[:, 0] >= -half_x) & (np.abs(off[:, 1]) <= half_y) & (np.abs(off[:, 2]) <= half_z)) | (
-        (off0[:, 0] >= -half_x) & (np.abs(off0[:, 1]) <= half_y) & (np.abs(off0[:, 2]) <= half_z)
-    )
+
+    def ahead(o: NDArray[np.float64]) -> NDArray[np.bool_]:
+        return (o[:, 0] >= -half_x) & (np.abs(o[:, 1]) <= half_y) & (np.abs(o[:, 2]) <= half_z)
+
+    ahead_all = ahead(off) | ahead(off0)
     blind_all = (states_all == CollisionState.OUT_OF_VIEW) & (z_all < near_field_m) & ahead_all
     out: list[RolloutCheck] = []
     start = 0
