@@ -78,6 +78,7 @@ from app.config import ShieldConfig, ShieldFacing
 from app.errors import DepthFrameError, PerceptionError
 from app.frames import euler_zxy_from_R, rot_z
 from app.perception.camera import CameraModel, DepthFrame
+from app.perception.kernels import N_PARAMS, P_A_CW, P_B_C, P_CAM, P_P_WC, P_PSI, P_R_SW, P_R_WC, P_SIGN, check_kernel
 
 __all__ = [
     "CollisionState",
@@ -317,6 +318,9 @@ class PreparedFrame:
     row_table : (LR, W, H) float32
         ``row_table[k, j, i]``: minimum of ``reach_m[i, j : j + 2**k]`` (column-major
         for memory locality of the row queries).
+    params : (N_PARAMS,) float
+        The above poses, the shield and the camera packed for the compiled check
+        (layout: the ``P_*`` offsets of :mod:`app.perception.kernels`).
     """
 
     frame: DepthFrame
@@ -331,6 +335,7 @@ class PreparedFrame:
     block_px: int
     table: NDArray[np.float32]
     row_table: NDArray[np.float32]
+    params: NDArray[np.float64]
 
 
 def _sparse_table(blocks: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -367,64 +372,6 @@ def _row_sparse_table(img: NDArray[np.float32]) -> NDArray[np.float32]:
     return t
 
 
-_LOG2 = np.zeros(4097, dtype=np.int64)
-_LOG2[1:] = np.floor(np.log2(np.arange(1, 4097))).astype(np.int64)
-
-
-def _range_min(
-    table: NDArray[np.float32], i0: NDArray[np.int64], i1: NDArray[np.int64], j0: NDArray[np.int64], j1: NDArray[np.int64]
-) -> NDArray[np.float32]:
-    """Minimum over block rectangles ``[i0, i1] x [j0, j1]`` (inclusive, non-empty)."""
-    _, lx, hb, wb = table.shape
-    ky = _LOG2[i1 - i0 + 1]
-    kx = _LOG2[j1 - j0 + 1]
-    base = (ky * lx + kx) * (hb * wb)
-    i1s = i1 - (1 << ky) + 1
-    j1s = j1 - (1 << kx) + 1
-    flat = table.reshape(-1)
-    a = flat[base + i0 * wb + j0]
-    b = flat[base + i0 * wb + j1s]
-    c = flat[base + i1s * wb + j0]
-    d = flat[base + i1s * wb + j1s]
-    return np.minimum(np.minimum(a, b), np.minimum(c, d))
-
-
-def _row_min(
-    row_table: NDArray[np.float32], i: NDArray[np.int64], j0: NDArray[np.int64], j1: NDArray[np.int64]
-) -> NDArray[np.float32]:
-    """Minimum over row segments ``[j0, j1]`` of rows ``i``; +inf where ``j0 > j1``."""
-    _, w, h = row_table.shape
-    empty = j0 > j1
-    j0 = np.where(empty, 0, j0)
-    j1 = np.where(empty, 0, j1)
-    k = _LOG2[j1 - j0 + 1]
-    base = k * (h * w) + i
-    flat = row_table.reshape(-1)
-    m = np.minimum(flat[base + j0 * h], flat[base + (j1 - (1 << k) + 1) * h])
-    return np.where(empty, np.float32(np.inf), m)
-
-
-_NEXT = np.array([1, 2, 3, 0])
-
-
-def _inside_quad(
-    qu: NDArray[np.float64],
-    qv: NDArray[np.float64],
-    eu: NDArray[np.float64],
-    ev: NDArray[np.float64],
-    pu: NDArray[np.float64],
-    pv: NDArray[np.float64],
-) -> NDArray[np.bool_]:
-    """Whether points (N, M) lie inside convex quads (N, 4) by more than ``_PX_EPS``.
-
-    ``eu, ev`` (N, 4) are the quads' edges, vertex k to vertex k + 1.
-    """
-    area2 = _fold_last(np.add, qu * qv[:, _NEXT] - qu[:, _NEXT] * qv)
-    sgn = np.sign(area2)[:, None, None]
-    cross = eu[:, None, :] * (pv[:, :, None] - qv[:, None, :]) - ev[:, None, :] * (pu[:, :, None] - qu[:, None, :])
-    return _fold_last(np.logical_and, sgn * cross > _PX_EPS * np.hypot(eu, ev)[:, None, :]) & (sgn[:, :, 0] != 0)
-
-
 class CollisionChecker:
     """Exact, fast P(q) for batches of query points against one depth frame.
 
@@ -444,12 +391,12 @@ class CollisionChecker:
     :class:`DepthFrame` object costs the per-frame precomputation once. An instance is
     not thread-safe.
 
-    Per shield, vectorised over the batch, three stages decide, each exact:
+    Per shield, in a compiled loop (:mod:`app.perception.kernels`), three stages
+    decide, each exact:
 
-    1. certificates on the 2-D block table (O(1) each): FREE when the minimum of
+    1. a certificate on the 2-D block table (O(1)): FREE when the minimum of
        ``reach_m`` over the blocks covering the quad's bounding box exceeds the
-       shield's threshold; COLLISION when the minimum over whole blocks inside a
-       rectangle inscribed in the quad is below it;
+       shield's threshold;
     2. the rest row by row: each pixel row of the quad is one interval of pixel
        centres, whose minimum the row tables give in O(1) (O(rows) per shield);
     3. shields within floating-point noise of a tie (relative 1e-6), or seen by a
@@ -463,18 +410,15 @@ class CollisionChecker:
         self.shield = shield
         self.block_px = int(block_px)
         self._last: PreparedFrame | None = None
-        s = shield
-        self._delta = np.array(
-            [
-                [0.0, s.psi_y_m, s.psi_z_m],
-                [0.0, -s.psi_y_m, s.psi_z_m],
-                [0.0, -s.psi_y_m, -s.psi_z_m],
-                [0.0, s.psi_y_m, -s.psi_z_m],
-            ]
-        )
         self._x_r = (np.arange(camera.width_px, dtype=float) - camera.cx_px) / camera.fx_px
         self._y_r = (np.arange(camera.height_px, dtype=float) - camera.cy_px) / camera.fy_px
-        self._px_max = np.array([[camera.width_px - 1], [camera.height_px - 1]])
+        # floor(log2(k)) for every span a sparse-table query can have (k <= the image side)
+        self._log2 = np.zeros(max(camera.width_px, camera.height_px) + 1, dtype=np.int64)
+        self._log2[1:] = np.floor(np.log2(np.arange(1, self._log2.size))).astype(np.int64)
+        c = camera
+        self._cam_params = np.array(
+            [c.fx_px, c.fy_px, c.cx_px, c.cy_px, c.min_range_m, c.max_range_m, _REL_EPS, _PX_EPS]
+        )
 
     # ------------------------------------------------------------------ per frame
 
@@ -519,6 +463,16 @@ class CollisionChecker:
         blocks = reach
         if bsz > 1:
             blocks = cv2.erode(reach, np.ones((bsz, bsz), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=float("inf"))[::bsz, ::bsz]
+        sh = self.shield
+        params = np.empty(N_PARAMS)
+        params[P_R_SW : P_R_SW + 9] = R_SW.ravel()
+        params[P_A_CW : P_A_CW + 9] = A_CW.ravel()
+        params[P_B_C : P_B_C + 3] = b_C
+        params[P_R_WC : P_R_WC + 9] = R_WC.ravel()
+        params[P_P_WC : P_P_WC + 3] = p_WC_W
+        params[P_SIGN] = sign
+        params[P_PSI : P_PSI + 3] = (sh.psi_x_m, sh.psi_y_m, sh.psi_z_m)
+        params[P_CAM : P_CAM + 8] = self._cam_params
         prepared = PreparedFrame(
             frame=frame,
             depth_eff_m=d_eff,
@@ -532,6 +486,7 @@ class CollisionChecker:
             block_px=bsz,
             table=_sparse_table(np.ascontiguousarray(blocks, dtype=np.float32)),
             row_table=_row_sparse_table(reach),
+            params=params,
         )
         self._last = prepared
         return prepared
@@ -566,148 +521,4 @@ class CollisionChecker:
         if not np.isfinite(q).all():
             raise PerceptionError("q_W contains NaN or inf")
         pf = self.prepare(frame)
-        q = q @ pf.R_SW.T  # into the shield frame
-        out = np.full(q.shape[0], CollisionState.OUT_OF_VIEW, dtype=np.int8)
-        if q.shape[0] == 0:
-            return out
-        cam = self.camera
-        psi_x = self.shield.psi_x_m
-        # shield centre in F_C, then the four corners by linearity
-        c_C = q @ pf.A_CW.T + (pf.b_C + pf.A_CW[:, 0] * psi_x)
-        corners_C = c_C[:, None, :] + (self._delta @ pf.A_CW.T)[None, :, :]
-        in_view, u, v, lo, hi = shield_view_state(corners_C, cam)
-        idx = np.flatnonzero(in_view)
-        if idx.size == 0:
-            return out
-        m = idx.size
-        u, v, lo, hi = u[idx], v[idx], lo[:, idx], hi[:, idx]
-        # per-shield threshold on reach_m (see PreparedFrame)
-        thr = pf.sign * (q[idx, 0] + psi_x - pf.p_WC_W[0])
-        thr_hi = thr * (1.0 + _REL_EPS)
-        thr_lo = thr * (1.0 - _REL_EPS)
-        res = np.full(m, -1, dtype=np.int8)  # -1: undecided
-        # pixel centres (integers) in the quad's bounding box, grown by the pixel margin
-        top = self._px_max
-        ji_0 = np.clip(np.ceil(lo[:2] - _PX_EPS), 0, top).astype(np.int64)  # (2, M): j0, i0
-        ji_1 = np.clip(np.floor(hi[:2] + _PX_EPS), 0, top).astype(np.int64)
-        empty = (ji_0[0] > ji_1[0]) | (ji_0[1] > ji_1[1])
-        res[empty] = CollisionState.FREE  # covers no pixel centre
-        across = thr <= 0.0  # the camera looks across world x: pixel by pixel
-        # 1. certificates on whole blocks. FREE: the blocks covering the bounding box.
-        bsz = pf.block_px
-        b_out0 = ji_0 // bsz
-        b_out1 = np.maximum(ji_1, ji_0) // bsz
-        mn_out = _range_min(pf.table, b_out0[1], b_out1[1], b_out0[0], b_out1[0])
-        res[(res < 0) & ~across & (mn_out > thr_hi)] = CollisionState.FREE
-        eu = u[:, _NEXT] - u
-        ev = v[:, _NEXT] - v
-        # COLLISION: whole blocks inside a rectangle inside the quad: the middle two
-        # corner coordinates on each axis, or that rectangle halved about the centre
-        # when a rotated quad does not contain it
-        k = np.flatnonzero((res < 0) & ~across)
-        if k.size:
-            uk, vk = u[k], v[k]
-            srt = np.sort(np.stack([uk, vk]), axis=2)  # (2, K, 4)
-            r0, r1 = srt[:, :, 1], srt[:, :, 2]  # (2, K)
-            cen = 0.5 * (srt[:, :, 0] + srt[:, :, 3])
-            h0, h1 = cen + 0.5 * (r0 - cen), cen + 0.5 * (r1 - cen)
-            pu = np.stack([r0[0], r1[0], r1[0], r0[0], h0[0], h1[0], h1[0], h0[0]], axis=1)
-            pv = np.stack([r0[1], r0[1], r1[1], r1[1], h0[1], h0[1], h1[1], h1[1]], axis=1)
-            inside = _inside_quad(uk, vk, eu[k], ev[k], pu, pv)
-            ok_full = _fold_last(np.logical_and, inside[:, :4])
-            ok = ok_full | _fold_last(np.logical_and, inside[:, 4:])
-            r0 = np.where(ok_full, r0, h0)
-            r1 = np.where(ok_full, r1, h1)
-            b_in0 = -(-np.ceil(r0).astype(np.int64) // bsz)  # whole blocks only
-            b_in1 = (np.floor(r1).astype(np.int64) + 1) // bsz - 1
-            ok &= (b_in0[0] <= b_in1[0]) & (b_in0[1] <= b_in1[1])
-            b_in0 = np.where(ok, b_in0, 0)
-            b_in1 = np.where(ok, b_in1, 0)
-            mn_in = _range_min(pf.table, b_in0[1], b_in1[1], b_in0[0], b_in1[0])
-            res[k[ok & (mn_in < thr_lo[k])]] = CollisionState.COLLISION
-        # 2. row by row
-        k = np.flatnonzero((res < 0) & ~across)
-        if k.size:
-            res[k] = self._rows(pf, u[k], v[k], eu[k], ev[k], lo[1, k], hi[1, k], ji_0[1, k], ji_1[1, k], thr_hi[k], thr_lo[k])
-        # 3. ties and cross views, pixel by pixel
-        for n in np.flatnonzero(res < 0):
-            res[n] = self._exact(pf, q[idx[n]], int(ji_0[1, n]), int(ji_1[1, n]), int(ji_0[0, n]), int(ji_1[0, n]))
-        out[idx] = res
-        return out
-
-    def _rows(
-        self,
-        pf: PreparedFrame,
-        u: NDArray[np.float64],
-        v: NDArray[np.float64],
-        eu: NDArray[np.float64],
-        ev: NDArray[np.float64],
-        v_min: NDArray[np.float64],
-        v_max: NDArray[np.float64],
-        i0: NDArray[np.int64],
-        i1: NDArray[np.int64],
-        thr_hi: NDArray[np.float64],
-        thr_lo: NDArray[np.float64],
-    ) -> NDArray[np.int8]:
-        """Row-interval decision for M shields: FREE, COLLISION or -1 (a tie).
-
-        Row i of a convex quad holds the pixel centres ``[ceil(L), floor(R)]``, with L
-        and R where the line v = i meets the quad's edges; the outer set is grown and
-        the inner set shrunk by the pixel margin, so that either decision is sure.
-        """
-        n_rows = i1 - i0 + 1
-        owner = np.repeat(np.arange(u.shape[0]), n_rows)
-        starts = np.cumsum(n_rows) - n_rows
-        row = np.arange(owner.size) + (i0 - starts)[owner]
-        vr = row.astype(float)
-        vmn, vmx = v_min[owner], v_max[owner]
-        vq = np.clip(vr, vmn, vmx)[:, None]  # clamped into the quad's v-range (outer set)
-        ua, va, dua, dva = u[owner], v[owner], eu[owner], ev[owner]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (vq - va) / dva
-        hit = (t >= 0.0) & (t <= 1.0)  # False for edges along a row (t is NaN or inf)
-        cross = ua + t * dua
-        # an edge along this row contributes both ends (its start; its end is the
-        # start of the next edge, which then meets the row at t = 0)
-        flat = (dva == 0) & (va == vq)
-        hit_or_flat = hit | flat
-        cross = np.where(flat, ua, cross)
-        lo = _fold_last(np.minimum, np.where(hit_or_flat, cross, np.inf))
-        hi = _fold_last(np.maximum, np.where(hit_or_flat, cross, -np.inf))
-        w1 = self.camera.width_px - 1
-        inner_row = (vr >= vmn + _PX_EPS) & (vr <= vmx - _PX_EPS)
-        with np.errstate(invalid="ignore"):
-            jo0 = np.nan_to_num(np.ceil(lo - _PX_EPS), posinf=w1 + 1).clip(0, w1 + 1).astype(np.int64)
-            jo1 = np.nan_to_num(np.floor(hi + _PX_EPS), neginf=-1).clip(-1, w1).astype(np.int64)
-            ji0 = np.nan_to_num(np.ceil(lo + _PX_EPS), posinf=w1 + 1).clip(0, w1 + 1).astype(np.int64)
-            ji1 = np.where(inner_row, np.nan_to_num(np.floor(hi - _PX_EPS), neginf=-1), -1).clip(-1, w1).astype(np.int64)
-        mm = _row_min(pf.row_table, np.concatenate([row, row]), np.concatenate([jo0, ji0]), np.concatenate([jo1, ji1]))
-        n = row.size
-        mo = np.minimum.reduceat(mm[:n], starts)
-        mi = np.minimum.reduceat(mm[n:], starts)
-        out = np.full(u.shape[0], -1, dtype=np.int8)
-        out[mo > thr_hi] = CollisionState.FREE
-        out[mi < thr_lo] = CollisionState.COLLISION
-        return out
-
-    def _exact(self, pf: PreparedFrame, q: NDArray[np.float64], i0: int, i1: int, j0: int, j1: int) -> int:
-        """Pixel-by-pixel P(q) on the shield's bounding box (grown by one pixel)."""
-        cam = self.camera
-        i0, j0 = max(i0 - 1, 0), max(j0 - 1, 0)
-        i1, j1 = min(i1 + 1, cam.height_px - 1), min(j1 + 1, cam.width_px - 1)
-        d = pf.depth_eff_m[i0 : i1 + 1, j0 : j1 + 1]
-        sh = self.shield
-        x_r = self._x_r[j0 : j1 + 1]
-        y_r = self._y_r[i0 : i1 + 1]
-        R, o = pf.R_WC, pf.p_WC_W
-        # ray direction in F_W for r_C = (x, y, 1): R_WC @ r_C, separable in x and y
-        dx = R[0, 0] * x_r[None, :] + R[0, 1] * y_r[:, None] + R[0, 2]
-        dy = R[1, 0] * x_r[None, :] + R[1, 1] * y_r[:, None] + R[1, 2]
-        dz = R[2, 0] * x_r[None, :] + R[2, 1] * y_r[:, None] + R[2, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (q[0] + sh.psi_x_m - o[0]) / dx  # optical depth of the hit (r_C has z = 1)
-            hy = o[1] + t * dy - q[1]
-            hz = o[2] + t * dz - q[2]
-            covered = (t > 0) & (np.abs(hy) <= sh.psi_y_m) & (np.abs(hz) <= sh.psi_z_m)
-            hit = covered & ~(d > t)
-        return CollisionState.COLLISION if hit.any() else CollisionState.FREE
+        return check_kernel(q, pf.params, pf.table, pf.row_table, pf.depth_eff_m, self._x_r, self._y_r, self._log2, pf.block_px)

@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
+from app.perception.kernels import lattice_median_kernel
 
 __all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
@@ -133,15 +134,9 @@ def frame_returns(
         raise PerceptionError(f"{columns} columns do not fit a {cam.width_px}x{cam.height_px} image")
     # the median of a lattice, which no single wild pixel moves and which cuts the
     # stereo noise by about 2.4
-    g = max(1, b // 3)
-    offs = [b // 2 + g * k for k in (-1, 0, 1)] if b >= 3 else [b // 2] * 3
-    raw = np.asarray(frame.depth_m)
-    with np.errstate(invalid="ignore"):
-        lattice = np.stack(
-            [raw[oi : oi + h * b : b, oj : oj + w * b : b][:h, :w] for oi in offs for oj in offs], axis=2
-        ).astype(np.float64)
-        lattice[~(lattice >= cam.min_range_m)] = np.inf  # NaN and too near: far
-    d = np.partition(lattice, 4, axis=2)[:, :, 4]
+    g = max(1, b // 3) if b >= 3 else 0
+    raw = np.asarray(frame.depth_m, dtype=np.float32)
+    d = lattice_median_kernel(raw, b, h, w, g, b // 2 - g, float(cam.min_range_m))
     x = ((b // 2 + b * np.arange(w)) - cam.cx_px) / cam.fx_px
     y = ((b // 2 + b * np.arange(h)) - cam.cy_px) / cam.fy_px
     ok = d <= min(cam.max_range_m, max_range_m)

@@ -84,6 +84,7 @@ from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
+from app.planning.kernels import trail_pick_kernel
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
@@ -889,16 +890,8 @@ class HybridPlanner:
 
 def _extend_trail(trail_W: NDArray[np.float64], p_W: NDArray[np.float64]) -> NDArray[np.float64]:
     """``trail_W`` (M, 3) with the points of ``p_W`` (N, 3) that lie a trail step on, capped."""
-    out = [trail_W] if trail_W.shape[0] else []
-    last = trail_W[-1] if trail_W.shape[0] else None
-    picked = []
-    for p in p_W:
-        if last is None or float(np.sum((p - last) ** 2)) >= _TRAIL_STEP_M**2:
-            picked.append(p)
-            last = p
-    if picked:
-        out.append(np.array(picked))
-    if not out:
+    last = trail_W[-1] if trail_W.shape[0] else np.full(3, math.nan)
+    picked = trail_pick_kernel(p_W, np.ascontiguousarray(last, dtype=float), _TRAIL_STEP_M**2)
+    if not picked.size:
         return trail_W
-    merged = np.vstack(out)
-    return merged[-_TRAIL_POINTS:]
+    return np.concatenate([trail_W, p_W[picked]])[-_TRAIL_POINTS:]

@@ -19,9 +19,9 @@ tilt is flown late, off the path that was checked. Every sample keeps time, posi
 velocity and the acceleration applied from it, consistent with the ZOH update
 ``p' = p + v T + a T^2 / 2``, ``v' = v + a T``: the streamer sends all three.
 
-The rollout is a short scalar loop (about 80 steps): it is written by hand with
-Python floats because the saturation makes it nonlinear (no matrix power applies)
-and, at this size, numpy's per-call overhead would dominate.
+The rollout is a short scalar loop (about 100 steps) that the saturation makes
+nonlinear (no matrix power applies), and at this size numpy's per-call overhead
+would dominate: it is compiled (:mod:`app.planning.kernels`).
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, shield_rotation_WS
 from app.perception.memory import PointMemory, first_intrusion
+from app.planning.kernels import follow_yaw_kernel, rollout_kernel
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.trajectory import Trajectory
 
@@ -123,11 +124,14 @@ class RolloutEngine:
         self.n_safety = horizon_steps(cfg.t_safety_s, cfg.t_s_s)
         self.n_total = self.n_h + self.n_safety
         self.design = design
-        # per-law scalar gains for the hand-written loop
+        # the compiled loop's per-law, per-axis gains (k_p; k_v) and limits
         self._gains = {
-            mode: (tuple(float(g) for g in law.k_p), tuple(float(g) for g in law.k_v))
+            mode: np.array([law.k_p, law.k_v], dtype=float)
             for mode, law in ((LawMode.GOAL, design.goal), (LawMode.ESCAPE, design.escape))
         }
+        lim = self.limits
+        j_max = math.nan if lim.j_max_m_s3 is None else lim.j_max_m_s3
+        self._limits = np.array([self.t_s_s, lim.a_max_m_s2, lim.v_max_m_s, lim.v_z_max_m_s, j_max])
 
     def law(self, mode: LawMode) -> LqrLaw:
         return self.design.law(mode)
@@ -165,118 +169,28 @@ class RolloutEngine:
         Rollout
             ``n_steps + 1`` samples.
         """
-        p0 = np.asarray(p0_W, dtype=float)
-        v0 = np.asarray(v0_W, dtype=float)
-        ref = np.asarray(reference_W, dtype=float)
-        for name, arr in (("p0_W", p0), ("v0_W", v0), ("reference_W", ref)):
-            if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-                raise PlanningError(f"{name} must be a finite 3-vector, got {arr!r}")
+        p0 = _vector3("p0_W", p0_W)
+        v0 = _vector3("v0_W", v0_W)
+        ref = _vector3("reference_W", reference_W)
         if not math.isfinite(t0_s):
             raise PlanningError(f"t0_s must be finite, got {t0_s!r}")
         n = self.n_total if n_steps is None else int(n_steps)
         if n < 1:
             raise PlanningError(f"n_steps must be >= 1, got {n}")
-        (kpx, kpy, kpz), (kvx, kvy, kvz) = self._gains[mode]
-        T = self.t_s_s
-        j_max = self.limits.j_max_m_s3
-        da_max = math.inf if j_max is None else j_max * T
-        if a0_W is None:
-            pax = pay = paz = math.nan
-        else:
-            a0 = np.asarray(a0_W, dtype=float)
-            if a0.shape != (3,) or not np.all(np.isfinite(a0)):
-                raise PlanningError(f"a0_W must be a finite 3-vector, got {a0!r}")
-            pax, pay, paz = float(a0[0]), float(a0[1]), float(a0[2])
-        half_T2 = 0.5 * T * T
-        a_max = self.limits.a_max_m_s2
-        a_max2 = a_max * a_max
-        dv_max = a_max * T
-        v_max = self.limits.v_max_m_s
-        v_max2 = v_max * v_max
-        vz_max = self.limits.v_z_max_m_s
-        rx, ry, rz = float(ref[0]), float(ref[1]), float(ref[2])
-        px, py, pz = float(p0[0]), float(p0[1]), float(p0[2])
-        vx, vy, vz = float(v0[0]), float(v0[1]), float(v0[2])
-        P = [0.0] * (3 * (n + 1))
-        V = [0.0] * (3 * (n + 1))
-        A = [0.0] * (3 * (n + 1))
-        P[0], P[1], P[2] = px, py, pz
-        V[0], V[1], V[2] = vx, vy, vz
-        sqrt = math.sqrt
-        for k in range(n + 1):
-            # u = -K (x - x_ref), per axis (K is block diagonal)
-            ax = -kpx * (px - rx) - kvx * vx
-            ay = -kpy * (py - ry) - kvy * vy
-            az = -kpz * (pz - rz) - kvz * vz
-            a2 = ax * ax + ay * ay + az * az
-            if a2 > a_max2:
-                s = a_max / sqrt(a2)
-                ax *= s
-                ay *= s
-                az *= s
-            if j_max is not None:
-                # approach the speed limit with the horizontal acceleration along the
-                # velocity tapering at j_max / 2 (a_par <= sqrt(j_max (v_max - |v|))),
-                # so reaching v_max is no step of the acceleration either
-                h = sqrt(vx * vx + vy * vy)
-                if h > 1e-9:
-                    a_par = (ax * vx + ay * vy) / h
-                    room = v_max - h
-                    cap = sqrt(j_max * room) if room > 0.0 else 0.0  # half j_max: slack for the slew
-                    if a_par > cap:
-                        cut = (a_par - cap) / h
-                        ax -= cut * vx
-                        ay -= cut * vy
-            if pax == pax:  # a previous command is known: slew at j_max
-                dx, dy, dz = ax - pax, ay - pay, az - paz
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 > da_max * da_max:
-                    s = da_max / sqrt(d2)
-                    ax, ay, az = pax + dx * s, pay + dy * s, paz + dz * s
-            nvx = vx + ax * T
-            nvy = vy + ay * T
-            nvz = vz + az * T
-            h2 = nvx * nvx + nvy * nvy
-            if h2 > v_max2 or nvz > vz_max or nvz < -vz_max:
-                # project the next velocity onto the admissible set, then keep the
-                # change within a_max T (it already is when v was admissible:
-                # projection onto a convex set is non-expansive)
-                if h2 > v_max2:
-                    s = v_max / sqrt(h2)
-                    nvx *= s
-                    nvy *= s
-                nvz = vz_max if nvz > vz_max else (-vz_max if nvz < -vz_max else nvz)
-                dx, dy, dz = nvx - vx, nvy - vy, nvz - vz
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 > dv_max * dv_max:
-                    s = dv_max / sqrt(d2)
-                    dx *= s
-                    dy *= s
-                    dz *= s
-                ax, ay, az = dx / T, dy / T, dz / T
-                nvx, nvy, nvz = vx + dx, vy + dy, vz + dz
-            i = 3 * k
-            A[i], A[i + 1], A[i + 2] = ax, ay, az
-            pax, pay, paz = ax, ay, az
-            if k == n:
-                break
-            # exact ZOH step of the double integrator (eq. 4.4)
-            px += vx * T + ax * half_T2
-            py += vy * T + ay * half_T2
-            pz += vz * T + az * half_T2
-            vx, vy, vz = nvx, nvy, nvz
-            j = i + 3
-            P[j], P[j + 1], P[j + 2] = px, py, pz
-            V[j], V[j + 1], V[j + 2] = vx, vy, vz
-        t = t0_s + T * np.arange(n + 1)
-        return Rollout(
-            mode=mode,
-            t_s=t,
-            p_W=np.array(P).reshape(n + 1, 3),
-            v_W=np.array(V).reshape(n + 1, 3),
-            a_W=np.array(A).reshape(n + 1, 3),
-            reference_W=ref.copy(),
-        )
+        a0 = _NO_ACCELERATION if a0_W is None else _vector3("a0_W", a0_W)
+        t, P, V, A = rollout_kernel(float(t0_s), p0, v0, ref, self._gains[mode], a0, n, self._limits)
+        return Rollout(mode=mode, t_s=t, p_W=P, v_W=V, a_W=A, reference_W=ref)
+
+
+_NO_ACCELERATION = np.full(3, math.nan)  # the kernel's "unknown" (it never writes its inputs)
+
+
+def _vector3(name: str, x: ArrayLike) -> NDArray[np.float64]:
+    """``x`` as a new contiguous float (3,) array; PlanningError unless a finite 3-vector."""
+    a = np.array(x, dtype=float)
+    if a.shape != (3,) or not all(map(math.isfinite, a.tolist())):
+        raise PlanningError(f"{name} must be a finite 3-vector, got {a!r}")
+    return a
 
 
 def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> float:
@@ -749,17 +663,7 @@ def follow_yaw(v_W: ArrayLike, yaw0_rad: float, follow_speed_m_s: float, rate_ma
         raise PlanningError(f"v_W must have shape (N, 3), got {v.shape}")
     if not (math.isfinite(yaw0_rad) and follow_speed_m_s > 0 and rate_max_rad_s > 0 and t_s_s > 0):
         raise PlanningError("follow_yaw needs a finite yaw0 and follow speed, rate and T_s > 0")
-    step = rate_max_rad_s * t_s_s
-    v2_min = follow_speed_m_s * follow_speed_m_s
-    out = [0.0] * v.shape[0]
-    yaw = float(yaw0_rad)
-    vx, vy = v[:, 0].tolist(), v[:, 1].tolist()
-    for k in range(v.shape[0]):
-        if k and vx[k] * vx[k] + vy[k] * vy[k] > v2_min:
-            d = _wrap(math.atan2(vy[k], vx[k]) - yaw)
-            yaw += max(-step, min(step, d))
-        out[k] = yaw
-    return np.array(out)
+    return follow_yaw_kernel(v, float(yaw0_rad), follow_speed_m_s * follow_speed_m_s, rate_max_rad_s * t_s_s)
 
 
 def turn_in_place(

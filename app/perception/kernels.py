@@ -1,0 +1,241 @@
+"""The compiled per-shield loop of :meth:`app.perception.collision.CollisionChecker.check`.
+
+A plan cycle checks a few hundred shields; vectorised over them, numpy spent most of
+its time in per-call overhead (about a hundred array operations a batch, each a few
+microseconds whatever its size). This loop decides one shield at a time with the
+stages documented in :mod:`app.perception.collision`:
+
+1. the view volume: OUT_OF_VIEW unless all four projected corners are in the image
+   and within the trusted range of optical depth;
+2. FREE when the minimum of the reach image over the blocks covering the quad's
+   bounding box clears the shield's threshold (one look-up in the 2-D sparse table);
+3. row by row: each pixel row of the quad is one interval of pixel centres (grown by
+   the pixel margin for the outer set, shrunk for the inner one), whose minimum the
+   row tables give in two look-ups; it stops at the first row that proves COLLISION;
+4. shields within floating-point noise of a tie, or seen by a camera looking across
+   world x, pixel by pixel with the reference's own test.
+
+It is compiled ahead of its first call (signature given, machine code cached beside
+the module) and releases the GIL. The answer is the reference's
+(:mod:`app.perception.reference`), point for point: the property tests check it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import float32, float64, int8, int64, types
+
+__all__ = ["check_kernel", "lattice_median_kernel", "P_R_SW", "P_A_CW", "P_B_C", "P_R_WC", "P_P_WC", "P_SIGN", "P_PSI", "P_CAM", "N_PARAMS"]
+
+# layout of the float parameter vector (built once per prepared frame)
+P_R_SW = 0  # (3, 3) row-major: F_W -> F_S
+P_A_CW = 9  # (3, 3): F_S -> F_C rotation
+P_B_C = 18  # (3,): F_S -> F_C translation
+P_R_WC = 21  # (3, 3): camera orientation in F_S
+P_P_WC = 30  # (3,): camera origin in F_S
+P_SIGN = 33  # sign of the optical axis' F_S-x component
+P_PSI = 34  # psi_x, psi_y, psi_z
+P_CAM = 37  # fx, fy, cx, cy, min_range, max_range, rel_eps, px_eps
+N_PARAMS = 45
+
+_FREE, _COLLISION, _OUT_OF_VIEW = 0, 1, 2
+
+
+def _in(dtype: types.Type, ndim: int) -> types.Array:
+    """An input array type of any layout, writable or not (e.g. a frame decoded in place)."""
+    return types.Array(dtype, ndim, "A", readonly=True)
+
+
+@numba.njit(
+    int8[::1](
+        _in(float64, 2),
+        _in(float64, 1),
+        _in(float32, 4),
+        _in(float32, 3),
+        _in(float32, 2),
+        _in(float64, 1),
+        _in(float64, 1),
+        _in(int64, 1),
+        int64,
+    ),
+    cache=True,
+    nogil=True,
+    error_model="numpy",
+)
+def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  # type: ignore[no-untyped-def]
+    """P(q) (0 FREE, 1 COLLISION, 2 OUT_OF_VIEW) of each row of ``q_W`` (N, 3) in F_W.
+
+    ``prm``: the parameter vector (offsets ``P_*``); ``table``, ``row_table``: the
+    prepared frame's sparse tables of the reach image; ``depth``: its effective depth;
+    ``x_r``, ``y_r``: the normalised image coordinates of the pixel columns and rows;
+    ``log2``: floor(log2(k)) for k >= 1.
+    """
+    n = q_W.shape[0]
+    out = np.full(n, _OUT_OF_VIEW, dtype=np.int8)
+    H, W = depth.shape
+    fx, fy, cx, cy = prm[P_CAM], prm[P_CAM + 1], prm[P_CAM + 2], prm[P_CAM + 3]
+    min_r, max_r = prm[P_CAM + 4], prm[P_CAM + 5]
+    rel_eps, px_eps = prm[P_CAM + 6], prm[P_CAM + 7]
+    psi_x, psi_y, psi_z = prm[P_PSI], prm[P_PSI + 1], prm[P_PSI + 2]
+    sign = prm[P_SIGN]
+    a = prm[P_A_CW : P_A_CW + 9]
+    # shield centre offset in F_C: b_C + A_CW e_x psi_x; corner offsets A_CW (0, +-psi_y, +-psi_z)
+    c0 = np.empty(3)
+    corner = np.empty((4, 3))
+    dy = (psi_y, -psi_y, -psi_y, psi_y)
+    dz = (psi_z, psi_z, -psi_z, -psi_z)
+    for r in range(3):
+        c0[r] = prm[P_B_C + r] + a[3 * r] * psi_x
+        for k in range(4):
+            corner[k, r] = a[3 * r + 1] * dy[k] + a[3 * r + 2] * dz[k]
+    u = np.empty(4)
+    v = np.empty(4)
+    eu = np.empty(4)
+    ev = np.empty(4)
+    qs = np.empty(3)
+    for m in range(n):
+        # into the shield frame
+        for r in range(3):
+            qs[r] = (
+                prm[P_R_SW + 3 * r] * q_W[m, 0] + prm[P_R_SW + 3 * r + 1] * q_W[m, 1] + prm[P_R_SW + 3 * r + 2] * q_W[m, 2]
+            )
+        cc0 = a[0] * qs[0] + a[1] * qs[1] + a[2] * qs[2] + c0[0]
+        cc1 = a[3] * qs[0] + a[4] * qs[1] + a[5] * qs[2] + c0[1]
+        cc2 = a[6] * qs[0] + a[7] * qs[1] + a[8] * qs[2] + c0[2]
+        # 1. the view volume (NaN fails every comparison)
+        ok = True
+        u_lo, u_hi, v_lo, v_hi = math.inf, -math.inf, math.inf, -math.inf
+        for k in range(4):
+            z = cc2 + corner[k, 2]
+            if not (z >= min_r and z <= max_r):
+                ok = False
+                break
+            u[k] = (cc0 + corner[k, 0]) / z * fx + cx
+            v[k] = (cc1 + corner[k, 1]) / z * fy + cy
+            if not (u[k] >= -0.5 and u[k] <= W - 0.5 and v[k] >= -0.5 and v[k] <= H - 0.5):
+                ok = False
+                break
+            u_lo, u_hi = min(u_lo, u[k]), max(u_hi, u[k])
+            v_lo, v_hi = min(v_lo, v[k]), max(v_hi, v[k])
+        if not ok:
+            continue
+        # pixel centres in the quad's bounding box, grown by the pixel margin
+        j0 = min(max(math.ceil(u_lo - px_eps), 0), W - 1)
+        j1 = min(max(math.floor(u_hi + px_eps), 0), W - 1)
+        i0 = min(max(math.ceil(v_lo - px_eps), 0), H - 1)
+        i1 = min(max(math.floor(v_hi + px_eps), 0), H - 1)
+        if j0 > j1 or i0 > i1:
+            out[m] = _FREE  # covers no pixel centre
+            continue
+        thr = sign * (qs[0] + psi_x - prm[P_P_WC])
+        res = -1
+        if thr > 0.0:
+            thr_hi = thr * (1.0 + rel_eps)
+            thr_lo = thr * (1.0 - rel_eps)
+            # 2. FREE on the blocks covering the bounding box
+            bi0, bi1 = i0 // block_px, i1 // block_px
+            bj0, bj1 = j0 // block_px, j1 // block_px
+            ky = log2[bi1 - bi0 + 1]
+            kx = log2[bj1 - bj0 + 1]
+            bi1s = bi1 - (1 << ky) + 1
+            bj1s = bj1 - (1 << kx) + 1
+            mn = min(
+                min(table[ky, kx, bi0, bj0], table[ky, kx, bi0, bj1s]),
+                min(table[ky, kx, bi1s, bj0], table[ky, kx, bi1s, bj1s]),
+            )
+            if mn > thr_hi:
+                out[m] = _FREE
+                continue
+            # 3. row by row
+            for k in range(4):
+                eu[k] = u[(k + 1) % 4] - u[k]
+                ev[k] = v[(k + 1) % 4] - v[k]
+            mo = math.inf
+            mi = math.inf
+            w1 = W - 1
+            for i in range(i0, i1 + 1):
+                vr = float(i)
+                vq = min(max(vr, v_lo), v_hi)  # clamped into the quad's v-range (outer set)
+                lo, hi = math.inf, -math.inf
+                for k in range(4):
+                    if ev[k] == 0.0:
+                        if v[k] == vq:  # an edge along this row: its start (its end starts the next)
+                            lo, hi = min(lo, u[k]), max(hi, u[k])
+                        continue
+                    t = (vq - v[k]) / ev[k]
+                    if t >= 0.0 and t <= 1.0:
+                        c = u[k] + t * eu[k]
+                        lo, hi = min(lo, c), max(hi, c)
+                inner = vr >= v_lo + px_eps and vr <= v_hi - px_eps
+                jo0 = w1 + 1 if lo == math.inf else min(max(math.ceil(lo - px_eps), 0), w1 + 1)
+                jo1 = -1 if hi == -math.inf else min(max(math.floor(hi + px_eps), -1), w1)
+                if jo0 <= jo1:
+                    kk = log2[jo1 - jo0 + 1]
+                    mo = min(mo, row_table[kk, jo0, i], row_table[kk, jo1 - (1 << kk) + 1, i])
+                if inner:
+                    ji0 = w1 + 1 if lo == math.inf else min(max(math.ceil(lo + px_eps), 0), w1 + 1)
+                    ji1 = -1 if hi == -math.inf else min(max(math.floor(hi - px_eps), -1), w1)
+                    if ji0 <= ji1:
+                        kk = log2[ji1 - ji0 + 1]
+                        mi = min(mi, row_table[kk, ji0, i], row_table[kk, ji1 - (1 << kk) + 1, i])
+                        if mi < thr_lo:
+                            break
+            if mi < thr_lo:
+                res = _COLLISION
+            elif mo > thr_hi:
+                res = _FREE
+        if res < 0:
+            # 4. pixel by pixel on the bounding box grown by one pixel
+            res = _FREE
+            o0, o1, o2 = prm[P_P_WC], prm[P_P_WC + 1], prm[P_P_WC + 2]
+            R = prm[P_R_WC : P_R_WC + 9]
+            h = qs[0] + psi_x - o0
+            for i in range(max(i0 - 1, 0), min(i1 + 1, H - 1) + 1):
+                yr = y_r[i]
+                for j in range(max(j0 - 1, 0), min(j1 + 1, W - 1) + 1):
+                    xr = x_r[j]
+                    ddx = R[0] * xr + R[1] * yr + R[2]
+                    ddy = R[3] * xr + R[4] * yr + R[5]
+                    ddz = R[6] * xr + R[7] * yr + R[8]
+                    t = h / ddx  # optical depth of the hit (r_C has z = 1)
+                    hy = o1 + t * ddy - qs[1]
+                    hz = o2 + t * ddz - qs[2]
+                    if t > 0 and abs(hy) <= psi_y and abs(hz) <= psi_z and not (depth[i, j] > t):
+                        res = _COLLISION
+                        break
+                if res == _COLLISION:
+                    break
+        out[m] = res
+    return out
+
+
+@numba.njit(float64[:, ::1](_in(float32, 2), int64, int64, int64, int64, int64, float64), cache=True, nogil=True)
+def lattice_median_kernel(depth, b, h, w, g, first, min_range):  # type: ignore[no-untyped-def]
+    """(h, w): per block of side ``b``, the median of its 3 x 3 pixel lattice (float64).
+
+    The lattice of block (i, j) is the pixels ``(i b + first + g r, j b + first + g c)``
+    for r, c in {0, 1, 2}; NaN and values below ``min_range`` count as +inf. Used by
+    :func:`app.perception.memory.frame_returns`.
+    """
+    out = np.empty((h, w))
+    vals = np.empty(9)
+    for i in range(h):
+        for j in range(w):
+            n = 0
+            for r in range(3):
+                for c in range(3):
+                    x = float(depth[i * b + first + g * r, j * b + first + g * c])
+                    if not (x >= min_range):
+                        x = math.inf
+                    # insertion into the sorted prefix
+                    k = n
+                    while k > 0 and vals[k - 1] > x:
+                        vals[k] = vals[k - 1]
+                        k -= 1
+                    vals[k] = x
+                    n += 1
+            out[i, j] = vals[4]
+    return out

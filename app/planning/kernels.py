@@ -1,0 +1,176 @@
+"""Compiled inner loops of the planner: the saturated rollout and the heading profile.
+
+Both are scalar recurrences (each sample depends on the one before), so numpy cannot
+vectorise them; in the interpreter they cost about 15 us a sample, which made them
+the largest part of a plan cycle. They are compiled ahead of their first call (the
+signatures are given, and the machine code is cached beside the module), do no
+allocation beyond their outputs and release the GIL, so the setpoint streamer's thread
+runs while they do. The arithmetic is the interpreter's, operation for operation:
+IEEE double precision with no reassociation or fused multiply-add (numba's default),
+so the results are the same floats the hand-written Python loops gave.
+
+Inputs are checked by the callers (:meth:`app.planning.patches.RolloutEngine.rollout`,
+:func:`app.planning.patches.follow_yaw`); these functions trust them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import float64, int64, types
+
+__all__ = ["rollout_kernel", "follow_yaw_kernel", "trail_pick_kernel"]
+
+_vec = float64[::1]
+_mat = float64[:, ::1]
+# inputs: any layout, writable or not
+_in_vec = types.Array(float64, 1, "A", readonly=True)
+_in_mat = types.Array(float64, 2, "A", readonly=True)
+
+
+@numba.njit(
+    types.Tuple((_vec, _mat, _mat, _mat))(float64, _in_vec, _in_vec, _in_vec, _in_mat, _in_vec, int64, _in_vec),
+    cache=True,
+    nogil=True,
+)
+def rollout_kernel(t0, p0, v0, ref, gains, a0, n, limits):  # type: ignore[no-untyped-def]
+    """(t, P, V, A): times (n + 1,) ``t0 + k T`` and states (n + 1, 3) of the saturated
+    closed loop from (p0, v0) toward ``ref``.
+
+    ``gains`` (2, 3): the per-axis position and velocity gains of the block-diagonal
+    law. ``a0``: the acceleration the start was reached with, NaN where unknown (the
+    first command is then free of the jerk limit). ``limits``: (T, a_max, v_max,
+    v_z_max, j_max), j_max NaN for none. The loop is the one documented in
+    :meth:`app.planning.patches.RolloutEngine.rollout`. (Few arguments: the call's
+    type dispatch costs about a microsecond an argument.)
+    """
+    T, a_max, v_max, vz_max, j_max = limits[0], limits[1], limits[2], limits[3], limits[4]
+    t = np.empty(n + 1)
+    for k in range(n + 1):
+        t[k] = t0 + T * float(k)
+    P = np.empty((n + 1, 3))
+    V = np.empty((n + 1, 3))
+    A = np.empty((n + 1, 3))
+    kpx, kpy, kpz = gains[0, 0], gains[0, 1], gains[0, 2]
+    kvx, kvy, kvz = gains[1, 0], gains[1, 1], gains[1, 2]
+    rx, ry, rz = ref[0], ref[1], ref[2]
+    px, py, pz = p0[0], p0[1], p0[2]
+    vx, vy, vz = v0[0], v0[1], v0[2]
+    pax, pay, paz = a0[0], a0[1], a0[2]
+    jerk = j_max == j_max
+    da_max = j_max * T if jerk else math.inf
+    half_T2 = 0.5 * T * T
+    a_max2 = a_max * a_max
+    dv_max = a_max * T
+    v_max2 = v_max * v_max
+    P[0, 0], P[0, 1], P[0, 2] = px, py, pz
+    V[0, 0], V[0, 1], V[0, 2] = vx, vy, vz
+    for k in range(n + 1):
+        # u = -K (x - x_ref), per axis (K is block diagonal)
+        ax = -kpx * (px - rx) - kvx * vx
+        ay = -kpy * (py - ry) - kvy * vy
+        az = -kpz * (pz - rz) - kvz * vz
+        a2 = ax * ax + ay * ay + az * az
+        if a2 > a_max2:
+            s = a_max / math.sqrt(a2)
+            ax *= s
+            ay *= s
+            az *= s
+        if jerk:
+            # approach the speed limit with the horizontal acceleration along the
+            # velocity tapering at j_max / 2 (a_par <= sqrt(j_max (v_max - |v|))),
+            # so reaching v_max is no step of the acceleration either
+            h = math.sqrt(vx * vx + vy * vy)
+            if h > 1e-9:
+                a_par = (ax * vx + ay * vy) / h
+                room = v_max - h
+                cap = math.sqrt(j_max * room) if room > 0.0 else 0.0  # half j_max: slack for the slew
+                if a_par > cap:
+                    cut = (a_par - cap) / h
+                    ax -= cut * vx
+                    ay -= cut * vy
+        if pax == pax:  # a previous command is known: slew at j_max
+            dx, dy, dz = ax - pax, ay - pay, az - paz
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > da_max * da_max:
+                s = da_max / math.sqrt(d2)
+                ax, ay, az = pax + dx * s, pay + dy * s, paz + dz * s
+        nvx = vx + ax * T
+        nvy = vy + ay * T
+        nvz = vz + az * T
+        h2 = nvx * nvx + nvy * nvy
+        if h2 > v_max2 or nvz > vz_max or nvz < -vz_max:
+            # project the next velocity onto the admissible set, then keep the change
+            # within a_max T (it already is when v was admissible: projection onto a
+            # convex set is non-expansive)
+            if h2 > v_max2:
+                s = v_max / math.sqrt(h2)
+                nvx *= s
+                nvy *= s
+            nvz = vz_max if nvz > vz_max else (-vz_max if nvz < -vz_max else nvz)
+            dx, dy, dz = nvx - vx, nvy - vy, nvz - vz
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 > dv_max * dv_max:
+                s = dv_max / math.sqrt(d2)
+                dx *= s
+                dy *= s
+                dz *= s
+            ax, ay, az = dx / T, dy / T, dz / T
+            nvx, nvy, nvz = vx + dx, vy + dy, vz + dz
+        A[k, 0], A[k, 1], A[k, 2] = ax, ay, az
+        pax, pay, paz = ax, ay, az
+        if k == n:
+            break
+        # exact ZOH step of the double integrator (eq. 4.4)
+        px += vx * T + ax * half_T2
+        py += vy * T + ay * half_T2
+        pz += vz * T + az * half_T2
+        vx, vy, vz = nvx, nvy, nvz
+        P[k + 1, 0], P[k + 1, 1], P[k + 1, 2] = px, py, pz
+        V[k + 1, 0], V[k + 1, 1], V[k + 1, 2] = vx, vy, vz
+    return t, P, V, A
+
+
+@numba.njit(float64[::1](_in_mat, float64, float64, float64), cache=True, nogil=True)
+def follow_yaw_kernel(v, yaw0, v2_min, step):  # type: ignore[no-untyped-def]
+    """Headings turning toward each sample's horizontal velocity by at most ``step``.
+
+    See :func:`app.planning.patches.follow_yaw`; ``v2_min`` is the squared follow speed.
+    """
+    n = v.shape[0]
+    out = np.empty(n)
+    yaw = yaw0
+    for k in range(n):
+        vx, vy = v[k, 0], v[k, 1]
+        if k and vx * vx + vy * vy > v2_min:
+            a = math.atan2(vy, vx) - yaw
+            d = math.atan2(math.sin(a), math.cos(a))
+            yaw += max(-step, min(step, d))
+        out[k] = yaw
+    return out
+
+
+@numba.njit(int64[::1](_in_mat, _in_vec, float64), cache=True, nogil=True)
+def trail_pick_kernel(p, last, step2):  # type: ignore[no-untyped-def]
+    """Indices of the points of ``p`` (N, 3) each at least sqrt(``step2``) from the one picked before.
+
+    ``last`` is the point before the first (NaN: none, the first is picked).
+    """
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    m = 0
+    lx, ly, lz = last[0], last[1], last[2]
+    have = lx == lx
+    for k in range(n):
+        x, y, z = p[k, 0], p[k, 1], p[k, 2]
+        if have:
+            dx, dy, dz = x - lx, y - ly, z - lz
+            if dx * dx + dy * dy + dz * dz < step2:
+                continue
+        out[m] = k
+        m += 1
+        lx, ly, lz = x, y, z
+        have = True
+    return out[:m]

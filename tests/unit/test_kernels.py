@@ -1,0 +1,97 @@
+"""The compiled inner loops: any input layout, read-only buffers, and no compiling in flight.
+
+What the loops compute is tested where it is used (test_patches, test_collision, the
+collision oracle's property tests, test_point_memory); these tests pin the interface.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.config import CameraConfig, PlannerConfig, ShieldConfig
+from app.perception.camera import CameraModel, DepthFrame
+from app.perception.collision import CollisionChecker
+from app.perception.kernels import check_kernel, lattice_median_kernel
+from app.perception.memory import frame_returns
+from app.planning.kernels import follow_yaw_kernel, rollout_kernel, trail_pick_kernel
+from app.planning.lqr import LawMode, design
+from app.planning.patches import RolloutEngine, follow_yaw
+
+CAMERA = CameraModel.from_config(CameraConfig(width_px=160, height_px=90))
+
+
+def _pole_frame(writable: bool) -> DepthFrame:
+    """A wall 4 m ahead with a pole 2 m ahead left of centre, in a buffer like a decoded message."""
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), 4.0, dtype=np.float32)
+    depth[:, 50:62] = 2.0
+    depth[10:20, 100:110] = np.nan  # a hole
+    buf = bytearray(depth.tobytes())
+    arr = np.frombuffer(bytes(buf) if not writable else buf, dtype=np.float32).reshape(depth.shape)
+    assert arr.flags.writeable is writable
+    return DepthFrame(arr, 0.0, np.eye(3), np.array([0.0, 0.0, 1.5]), CAMERA)
+
+
+def test_a_read_only_depth_buffer_is_checked_and_remembered_like_a_writable_one() -> None:
+    ro, rw = _pole_frame(False), _pole_frame(True)
+    q = np.stack([np.linspace(0.0, 3.5, 40), np.linspace(-1.0, 1.0, 40), np.full(40, 1.5)], axis=1)
+    a = CollisionChecker(CAMERA, ShieldConfig()).check(ro, q)
+    b = CollisionChecker(CAMERA, ShieldConfig()).check(rw, q)
+    np.testing.assert_array_equal(a, b)
+    assert 0 in a.tolist() and 1 in a.tolist()  # the scene has free and colliding shields
+    for x, y in zip(frame_returns(ro, 40, 3.0), frame_returns(rw, 40, 3.0)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_strided_and_read_only_query_points_give_the_contiguous_answer() -> None:
+    frame = _pole_frame(True)
+    checker = CollisionChecker(CAMERA, ShieldConfig())
+    q = np.stack([np.linspace(0.0, 3.5, 80), np.linspace(-1.0, 1.0, 80), np.full(80, 1.5)], axis=1)
+    strided = np.asfortranarray(q)[::2]
+    strided.flags.writeable = False
+    np.testing.assert_array_equal(checker.check(frame, strided), checker.check(frame, np.ascontiguousarray(q[::2])))
+
+
+def test_rollout_and_headings_accept_views_and_read_only_arrays() -> None:
+    cfg = PlannerConfig()
+    engine = RolloutEngine(cfg, design(cfg))
+    base = np.array([[0.0, 0.0, 1.5], [1.0, 0.2, 0.0], [20.0, 3.0, 1.5]])
+    ro = base.copy()
+    ro.flags.writeable = False
+    a = engine.rollout(LawMode.GOAL, 0.0, ro[0], ro[1], ro[2], a0_W=np.zeros(3))
+    b = engine.rollout(LawMode.GOAL, 0.0, base[0].tolist(), base[1].tolist(), base[2].tolist(), a0_W=[0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(a.p_W, b.p_W)
+    v = a.v_W[::3]
+    v.flags.writeable = False
+    np.testing.assert_array_equal(follow_yaw(v, 0.0, 0.3, 1.0, 0.02), follow_yaw(v.copy(), 0.0, 0.3, 1.0, 0.02))
+
+
+@pytest.mark.parametrize(
+    "kernel, args",
+    [
+        (rollout_kernel, (0.0, np.zeros(3, np.float32), np.zeros(3), np.zeros(3), np.zeros((2, 3)), np.zeros(3), 5, np.ones(5))),
+        (follow_yaw_kernel, (np.zeros((4, 3), np.float32), 0.0, 0.1, 0.1)),
+        (trail_pick_kernel, (np.zeros((4, 3), np.float32), np.zeros(3), 0.01)),
+        (lattice_median_kernel, (np.zeros((9, 9)), 3, 3, 3, 1, 0, 0.1)),
+        (
+            check_kernel,
+            (
+                np.zeros((1, 3), np.float32),
+                np.zeros(45),
+                np.zeros((1, 1, 1, 1), np.float32),
+                np.zeros((1, 1, 1), np.float32),
+                np.zeros((1, 1), np.float32),
+                np.zeros(1),
+                np.zeros(1),
+                np.zeros(2, np.int64),
+                1,
+            ),
+        ),
+    ],
+)
+def test_kernels_are_compiled_ahead_and_never_compile_for_other_types_in_flight(kernel, args) -> None:
+    # one signature, compiled at import; a call with another dtype is refused, not
+    # compiled (which would stop the process for seconds mid-flight)
+    assert len(kernel.signatures) == 1
+    with pytest.raises(TypeError, match="No matching definition"):
+        kernel(*args)
