@@ -302,6 +302,8 @@ class PreparedFrame:
         +1.0 or -1.0.
     R_SW : (3, 3) float
         F_W -> F_S rotation; query points enter as ``R_SW @ q_W``.
+    R_WS : (3, 3) float
+        Its inverse, :func:`shield_rotation_WS` of the capture attitude.
     A_CW : (3, 3) float
         Shield-frame-to-camera rotation, ``p_C = A_CW @ p_S + b_C``.
     b_C : (3,) float
@@ -328,6 +330,7 @@ class PreparedFrame:
     reach_m: NDArray[np.float32]
     sign: float
     R_SW: NDArray[np.float64]
+    R_WS: NDArray[np.float64]
     A_CW: NDArray[np.float64]
     b_C: NDArray[np.float64]
     R_WC: NDArray[np.float64]
@@ -444,7 +447,8 @@ class CollisionChecker:
         cam = self.camera
         d_eff = effective_depth(frame.depth_m, cam, self.shield.hole_fill_px)
         # work in the shield frame F_S: the pose turned by R_SW (identity: the thesis)
-        R_SW = shield_rotation_WS(self.shield, frame.R_WB).T
+        R_WS = shield_rotation_WS(self.shield, frame.R_WB)
+        R_SW = R_WS.T
         R_WB = R_SW @ frame.R_WB
         p_WB = R_SW @ frame.p_WB_W
         A_CW = cam.R_CB @ R_WB.T
@@ -479,6 +483,7 @@ class CollisionChecker:
             reach_m=reach,
             sign=sign,
             R_SW=R_SW,
+            R_WS=R_WS,
             A_CW=A_CW,
             b_C=b_C,
             R_WC=R_WC,

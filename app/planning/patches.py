@@ -26,6 +26,7 @@ would dominate: it is compiled (:mod:`app.planning.kernels`).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -236,6 +237,16 @@ def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[
     )
 
 
+@functools.lru_cache(maxsize=8)
+def _near_field_cached(camera: CameraModel, shield: ShieldConfig, R_WB_bytes: bytes) -> float:
+    return near_field_depth_m(camera, shield, np.frombuffer(R_WB_bytes).reshape(3, 3))
+
+
+def _near_field_of(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> float:
+    """:func:`near_field_depth_m`, computed once per attitude (a frame is checked many times)."""
+    return _near_field_cached(camera, shield, np.ascontiguousarray(R_WB, dtype=float).tobytes())
+
+
 @dataclass(frozen=True, eq=False)
 class RolloutCheck:
     """The collision verdict on a whole rollout.
@@ -303,9 +314,9 @@ def check_rollouts(
     states_all = checker.check(frame, p_all)
     r_mem = memory.radius_m if memory is not None else 0.0
     d_mem = memory.distance(p_all, r_mem) if memory is not None else None
-    near_field_m = near_field_depth_m(frame.camera, checker.shield, frame.R_WB)
+    near_field_m = _near_field_of(frame.camera, checker.shield, frame.R_WB)
     sh = checker.shield
-    R_WS = shield_rotation_WS(sh, frame.R_WB)
+    R_WS = checker.prepare(frame).R_WS
     p_shield = p_all + sh.psi_x_m * R_WS[:, 0]
     z_all = frame.camera.world_to_camera(p_shield, frame.R_WB, frame.p_WB_W)[:, 2]
     # offsets sideways and vertically in the shield frame (F_W for the thesis's shield)
@@ -315,7 +326,7 @@ def check_rollouts(
     # that ends there), sideways and vertically, so that a sideways move is never
     # flown blind (the autopilot lags the plan by tenths of a metre in a turn, which
     # would otherwise make every rollout from the queued end leave the view)
-    p_start = np.concatenate([np.broadcast_to(r.p_W[0], r.p_W.shape) for r in rollouts])
+    p_start = np.repeat(np.stack([r.p_W[0] for r in rollouts]), [len(r) for r in rollouts], axis=0)
     off0 = (p_all - p_start) @ R_WS
     # ... and not behind either: a rollout along the shield's -x axis (away from where
     # the camera looks, as after a yaw scan turned it) stays within half a shield
