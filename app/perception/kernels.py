@@ -239,3 +239,55 @@ def lattice_median_kernel(depth, b, h, w, g, first, min_range):  # type: ignore[
                     n += 1
             out[i, j] = vals[4]
     return out
+
+
+_KEY_BITS = 21
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+
+
+@numba.njit(int64[::1](_in(float64, 2), float64), cache=True, nogil=True)
+def cell_keys_kernel(p, cell):  # type: ignore[no-untyped-def]
+    """Packed keys of the cubes of side ``cell`` that hold the points ``p`` (N, 3)."""
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        cx = int64(math.floor(p[k, 0] / cell)) + _KEY_OFFSET
+        cy = int64(math.floor(p[k, 1] / cell)) + _KEY_OFFSET
+        cz = int64(math.floor(p[k, 2] / cell)) + _KEY_OFFSET
+        out[k] = (cx << (2 * _KEY_BITS)) | (cy << _KEY_BITS) | cz
+    return out
+
+
+@numba.njit(float64[::1](_in(float64, 2), _in(float64, 2), _in(int64, 1), float64, float64), cache=True, nogil=True)
+def nearest_within_kernel(q, pts, keys, cell, upper):  # type: ignore[no-untyped-def]
+    """Distance from each query (M, 3) to the nearest of ``pts`` (N, 3), +inf unless < ``upper``.
+
+    ``pts`` are sorted by their ``keys`` (:func:`cell_keys_kernel` with side ``cell``,
+    which must exceed ``upper``: then every point nearer than ``upper`` lies in one of
+    the 27 cubes around the query's, 9 stacks of 3 consecutive keys). The distance is ``sqrt`` of the sum of the
+    squared differences, x, y, z in that order, compared squared, as
+    scipy's cKDTree does.
+    """
+    m = q.shape[0]
+    out = np.empty(m)
+    upper2 = upper * upper
+    for a in range(m):
+        qx, qy, qz = q[a, 0], q[a, 1], q[a, 2]
+        cx = int64(math.floor(qx / cell)) + _KEY_OFFSET
+        cy = int64(math.floor(qy / cell)) + _KEY_OFFSET
+        cz = int64(math.floor(qz / cell)) + _KEY_OFFSET
+        best = math.inf
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                # the three cubes stacked along z are consecutive in key order
+                column = ((cx + dx) << (2 * _KEY_BITS)) | ((cy + dy) << _KEY_BITS)
+                last = column | (cz + 1)
+                i = np.searchsorted(keys, column | (cz - 1))
+                while i < keys.shape[0] and keys[i] <= last:
+                    ex, ey, ez = pts[i, 0] - qx, pts[i, 1] - qy, pts[i, 2] - qz
+                    d2 = ex * ex + ey * ey + ez * ez
+                    if d2 < best:
+                        best = d2
+                    i += 1
+        out[a] = math.sqrt(best) if best < upper2 else math.inf
+    return out

@@ -23,11 +23,10 @@ from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
-from app.perception.kernels import lattice_median_kernel
+from app.perception.kernels import cell_keys_kernel, lattice_median_kernel, nearest_within_kernel
 
 __all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
@@ -100,21 +99,35 @@ class PointMemory:
         return replace(self, points_W=pts[first], stamps_s=stamps[first])
 
     @cached_property
-    def _tree(self) -> cKDTree:
-        return cKDTree(self.points_W)
+    def _grids(self) -> dict[float, tuple[float, NDArray[np.float64], NDArray[np.int64]]]:
+        # per search bound: (cube side, points sorted by cube, their cube keys)
+        return {}
 
     def distance(self, q_W: ArrayLike, upper_m: float) -> NDArray[np.float64]:
         """Distance (M,) from each query point (M, 3) to the nearest point kept, metres.
 
-        ``inf`` where none is within ``upper_m`` (the search stops there).
+        ``inf`` where none is nearer than ``upper_m`` (the search stops there). The
+        points are hashed into cubes a little larger than ``upper_m`` (once per
+        memory and bound), so a query looks at the 27 cubes around its own.
         """
         q = np.asarray(q_W, dtype=float)
         if q.ndim != 2 or q.shape[1] != 3 or not np.isfinite(q).all():
             raise PerceptionError(f"q_W must be a finite (M, 3) array, got shape {q.shape}")
+        upper = float(upper_m)
+        if not upper > 0:
+            raise PerceptionError(f"upper_m must be > 0, got {upper_m!r}")
         if len(self) == 0 or q.shape[0] == 0:
             return np.full(q.shape[0], np.inf)
-        dist, _ = self._tree.query(q, k=1, distance_upper_bound=float(upper_m))
-        return np.asarray(dist, dtype=float)
+        grid = self._grids.get(upper)
+        if grid is None:
+            # larger than the bound by far more than rounding: a point nearer than it
+            # is never more than one cube away on any axis
+            cell = upper * (1.0 + 1e-6)
+            keys = cell_keys_kernel(self.points_W, cell)
+            order = np.argsort(keys, kind="stable")
+            grid = self._grids[upper] = (cell, np.ascontiguousarray(self.points_W[order]), keys[order])
+        cell, pts, keys = grid
+        return nearest_within_kernel(q, pts, keys, cell, upper)
 
 
 def frame_returns(

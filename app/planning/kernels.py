@@ -19,9 +19,9 @@ import math
 
 import numba
 import numpy as np
-from numba import float64, int64, types
+from numba import float64, int8, int64, types
 
-__all__ = ["rollout_kernel", "follow_yaw_kernel", "trail_pick_kernel"]
+__all__ = ["rollout_kernel", "follow_yaw_kernel", "trail_pick_kernel", "rollout_verdicts_kernel"]
 
 _vec = float64[::1]
 _mat = float64[:, ::1]
@@ -174,3 +174,65 @@ def trail_pick_kernel(p, last, step2):  # type: ignore[no-untyped-def]
         lx, ly, lz = x, y, z
         have = True
     return out[:m]
+
+
+@numba.njit(
+    int64[:, ::1](
+        types.Array(int8, 1, "A", readonly=True),
+        _in_vec,
+        _in_mat,
+        _in_mat,
+        _in_vec,
+        types.Array(int64, 1, "A", readonly=True),
+        _in_vec,
+    ),
+    cache=True,
+    nogil=True,
+)
+def rollout_verdicts_kernel(states, z_C, off, off0, d_mem, lengths, prm):  # type: ignore[no-untyped-def]
+    """Per rollout (its samples consecutive, ``lengths`` of them): (state, index, blind, remembered).
+
+    The rule of :func:`app.planning.patches.check_rollouts`: a leading sample is blind
+    (skipped) while it is OUT_OF_VIEW (2), its shield nearer than the near field in
+    optical depth ``z_C`` and within the half-shield box ahead of the capture point
+    (``off``) or of the rollout's start (``off0``); the first later sample that is not
+    FREE (0) decides, unless a sample comes too near a remembered return first
+    (``d_mem``: distances to it, empty for no memory). ``prm``: (near field, half
+    psi_x, half psi_y, half psi_z, memory radius). ``index`` is -1 for FREE.
+    """
+    near, hx, hy, hz, r_mem = prm[0], prm[1], prm[2], prm[3], prm[4]
+    use_mem = d_mem.shape[0] > 0
+    out = np.empty((lengths.shape[0], 4), dtype=np.int64)
+    s = 0
+    for m in range(lengths.shape[0]):
+        n = lengths[m]
+        blind = n
+        for k in range(n):
+            a = s + k
+            ahead = (off[a, 0] >= -hx and abs(off[a, 1]) <= hy and abs(off[a, 2]) <= hz) or (
+                off0[a, 0] >= -hx and abs(off0[a, 1]) <= hy and abs(off0[a, 2]) <= hz
+            )
+            if not (states[a] == 2 and z_C[a] < near and ahead):
+                blind = k
+                break
+        i = n
+        for k in range(blind, n):
+            if states[s + k] != 0:
+                i = k
+                break
+        j = n
+        if use_mem:
+            lim = min(r_mem, d_mem[s])
+            for k in range(1, n):
+                if d_mem[s + k] < lim:
+                    j = k
+                    break
+        if j < i:
+            out[m, 0], out[m, 1], out[m, 3] = 1, j, 1
+        elif i < n:
+            out[m, 0], out[m, 1], out[m, 3] = states[s + i], i, 0
+        else:
+            out[m, 0], out[m, 1], out[m, 3] = 0, -1, 0
+        out[m, 2] = blind
+        s += n
+    return out

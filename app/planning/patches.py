@@ -37,8 +37,8 @@ from app.config import LimitsConfig, PlannerConfig, ShieldConfig
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, shield_rotation_WS
-from app.perception.memory import PointMemory, first_intrusion
-from app.planning.kernels import follow_yaw_kernel, rollout_kernel
+from app.perception.memory import PointMemory
+from app.planning.kernels import follow_yaw_kernel, rollout_kernel, rollout_verdicts_kernel
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.trajectory import Trajectory
 
@@ -330,35 +330,21 @@ def check_rollouts(
     off0 = (p_all - p_start) @ R_WS
     # ... and not behind either: a rollout along the shield's -x axis (away from where
     # the camera looks, as after a yaw scan turned it) stays within half a shield
-    # sideways of where it starts, and is blind all the way
-    half_x, half_y, half_z = 0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m
-
-    def ahead(o: NDArray[np.float64]) -> NDArray[np.bool_]:
-        return (o[:, 0] >= -half_x) & (np.abs(o[:, 1]) <= half_y) & (np.abs(o[:, 2]) <= half_z)
-
-    ahead_all = ahead(off) | ahead(off0)
-    blind_all = (states_all == CollisionState.OUT_OF_VIEW) & (z_all < near_field_m) & ahead_all
+    # sideways of where it starts, and is blind all the way (the box test and the
+    # verdicts: :func:`app.planning.kernels.rollout_verdicts_kernel`)
+    lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
+    prm = np.array([near_field_m, 0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m, r_mem])
+    verdicts = rollout_verdicts_kernel(states_all, z_all, off, off0, _NO_DISTANCES if d_mem is None else d_mem, lengths, prm)
     out: list[RolloutCheck] = []
     start = 0
-    for r in rollouts:
-        n = len(r)
+    for (state, index, blind, remembered), n in zip(verdicts.tolist(), lengths.tolist()):
         states = states_all[start : start + n]
-        not_blind = np.flatnonzero(~blind_all[start : start + n])
-        blind = int(not_blind[0]) if not_blind.size else n
-        bad = np.flatnonzero(states[blind:] != CollisionState.FREE)
-        i = int(bad[0]) + blind if bad.size else n
-        j = n
-        if d_mem is not None:
-            hit = first_intrusion(d_mem[start : start + n], r_mem)
-            j = n if hit is None else hit
         start += n
-        if j < i:
-            out.append(RolloutCheck(CollisionState.COLLISION, j, states, blind, remembered=True))
-        elif i < n:
-            out.append(RolloutCheck(CollisionState(int(states[i])), i, states, blind))
-        else:
-            out.append(RolloutCheck(CollisionState.FREE, None, states, blind))
+        out.append(RolloutCheck(CollisionState(state), None if index < 0 else index, states, blind, bool(remembered)))
     return out
+
+
+_NO_DISTANCES = np.empty(0)
 
 
 def _polyline(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None:

@@ -12,9 +12,9 @@ import pytest
 from app.config import CameraConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker
-from app.perception.kernels import check_kernel, lattice_median_kernel
+from app.perception.kernels import cell_keys_kernel, check_kernel, lattice_median_kernel, nearest_within_kernel
 from app.perception.memory import frame_returns
-from app.planning.kernels import follow_yaw_kernel, rollout_kernel, trail_pick_kernel
+from app.planning.kernels import follow_yaw_kernel, rollout_kernel, rollout_verdicts_kernel, trail_pick_kernel
 from app.planning.lqr import LawMode, design
 from app.planning.patches import RolloutEngine, follow_yaw
 
@@ -73,6 +73,12 @@ def test_rollout_and_headings_accept_views_and_read_only_arrays() -> None:
         (follow_yaw_kernel, (np.zeros((4, 3), np.float32), 0.0, 0.1, 0.1)),
         (trail_pick_kernel, (np.zeros((4, 3), np.float32), np.zeros(3), 0.01)),
         (lattice_median_kernel, (np.zeros((9, 9)), 3, 3, 3, 1, 0, 0.1)),
+        (cell_keys_kernel, (np.zeros((2, 3), np.float32), 0.25)),
+        (nearest_within_kernel, (np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2), 0.3, 0.25)),
+        (
+            rollout_verdicts_kernel,
+            (np.zeros(3, np.int64), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(0), np.array([3]), np.zeros(5)),
+        ),
         (
             check_kernel,
             (

@@ -104,3 +104,22 @@ def test_first_intrusion_is_the_first_sample_nearer_than_the_radius_and_the_star
     assert first_intrusion(np.array([0.1, 0.15, 0.05]), 0.25) == 2
     # nothing within the radius (inf: none within the search bound)
     assert first_intrusion(np.array([np.inf, np.inf]), 0.25) is None
+
+
+def test_distance_equals_a_kd_tree_search_including_points_exactly_at_the_bound() -> None:
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform([0.0, -3.0, 0.0], [4.0, 3.0, 3.0], size=(2000, 3))
+    mem = PointMemory(points_W=pts, stamps_s=np.zeros(len(pts)))
+    q = np.concatenate([pts[:100] + rng.normal(scale=0.2, size=(100, 3)), pts[100:150] + [0.25, 0.0, 0.0], [[50.0, 0.0, 0.0]]])
+    for bound in (0.25, 0.1, 1.0):
+        expected = cKDTree(pts).query(q, k=1, distance_upper_bound=bound)[0]
+        np.testing.assert_array_equal(mem.distance(q, bound), expected)
+    assert mem.distance(q, 0.25)[-1] == np.inf  # nothing near
+
+
+def test_distance_refuses_a_bound_that_is_not_positive() -> None:
+    mem = PointMemory().add(_wall(2.0))
+    with pytest.raises(PerceptionError, match="upper_m"):
+        mem.distance(np.zeros((1, 3)), 0.0)
