@@ -78,7 +78,19 @@ from app.config import ShieldConfig, ShieldFacing
 from app.errors import DepthFrameError, PerceptionError
 from app.frames import euler_zxy_from_R, rot_z
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.kernels import N_PARAMS, P_A_CW, P_B_C, P_CAM, P_P_WC, P_PSI, P_R_SW, P_R_WC, P_SIGN, check_kernel
+from app.perception.kernels import (
+    N_PARAMS,
+    P_A_CW,
+    P_B_C,
+    P_CAM,
+    P_P_WC,
+    P_PSI,
+    P_R_SW,
+    P_R_WC,
+    P_SIGN,
+    check_kernel,
+    reach_tables_kernel,
+)
 
 __all__ = [
     "CollisionState",
@@ -341,40 +353,6 @@ class PreparedFrame:
     params: NDArray[np.float64]
 
 
-def _sparse_table(blocks: NDArray[np.float32]) -> NDArray[np.float32]:
-    """2-D sparse table of range minima over a (Hb, Wb) array (+inf where undefined)."""
-    hb, wb = blocks.shape
-    ly = int(np.log2(hb)) + 1
-    lx = int(np.log2(wb)) + 1
-    t = np.full((ly, lx, hb, wb), np.inf, dtype=np.float32)
-    t[0, 0] = blocks
-    for kx in range(1, lx):
-        s = 1 << (kx - 1)
-        np.minimum(t[0, kx - 1, :, : wb - s], t[0, kx - 1, :, s:], out=t[0, kx, :, : wb - s])
-    for ky in range(1, ly):
-        s = 1 << (ky - 1)
-        np.minimum(t[ky - 1, :, : hb - s, :], t[ky - 1, :, s:, :], out=t[ky, :, : hb - s, :])
-    return t
-
-
-def _row_sparse_table(img: NDArray[np.float32]) -> NDArray[np.float32]:
-    """1-D sparse tables of range minima along each row of an (H, W) array.
-
-    Stored column-major, ``t[k, j, i] = min(img[i, j : j + 2**k])``, so that the
-    queries of one shield (consecutive rows, slowly moving ends) read neighbouring
-    memory instead of one cache line per row.
-    """
-    h, w = img.shape
-    lr = int(np.log2(w)) + 1
-    t = np.empty((lr, w, h), dtype=np.float32)
-    t[0] = img.T
-    for k in range(1, lr):
-        s = 1 << (k - 1)
-        np.minimum(t[k - 1, : w - s], t[k - 1, s:], out=t[k, : w - s])
-        t[k, w - s :] = np.inf
-    return t
-
-
 class CollisionChecker:
     """Exact, fast P(q) for batches of query points against one depth frame.
 
@@ -455,18 +433,25 @@ class CollisionChecker:
         b_C = -(cam.R_CB @ (R_WB.T @ p_WB + cam.p_BC_B))
         R_WC, p_WC_W = cam.camera_pose_W(R_WB, p_WB)
         sign = 1.0 if R_WC[0, 2] >= 0.0 else -1.0
-        # g(r): world-x component of R_WC @ (x, y, 1), separable in x and y
-        g = (sign * R_WC[0, 0]) * self._x_r[None, :] + ((sign * R_WC[0, 1]) * self._y_r + sign * R_WC[0, 2])[:, None]
-        with np.errstate(invalid="ignore"):
-            reach = d_eff * g
-        reach[~(g > 0.0)] = -np.inf  # never covered by a shield this table serves
-        reach = reach.astype(np.float32)
+        # g(r): world-x component of R_WC @ (x, y, 1), separable in x and y; the reach
+        # image d_eff * g (-inf where g <= 0: never covered by a shield this table
+        # serves), the minima of its bsz x bsz blocks (the border beyond the image
+        # +inf) in a 2-D sparse table, and the row tables
         bsz = self.block_px
-        # block minima: a bsz x bsz min filter anchored at the block's corner, sampled
-        # once per block (the border beyond the image counts as +inf)
-        blocks = reach
-        if bsz > 1:
-            blocks = cv2.erode(reach, np.ones((bsz, bsz), np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT, borderValue=float("inf"))[::bsz, ::bsz]
+        h, w = d_eff.shape
+        hb, wb = -(-h // bsz), -(-w // bsz)
+        reach, table, row_table = reach_tables_kernel(
+            d_eff,
+            self._x_r,
+            self._y_r,
+            sign * R_WC[0, 0],
+            sign * R_WC[0, 1],
+            sign * R_WC[0, 2],
+            bsz,
+            int(np.log2(hb)) + 1,
+            int(np.log2(wb)) + 1,
+            int(np.log2(w)) + 1,
+        )
         sh = self.shield
         params = np.empty(N_PARAMS)
         params[P_R_SW : P_R_SW + 9] = R_SW.ravel()
@@ -489,8 +474,8 @@ class CollisionChecker:
             R_WC=R_WC,
             p_WC_W=p_WC_W,
             block_px=bsz,
-            table=_sparse_table(np.ascontiguousarray(blocks, dtype=np.float32)),
-            row_table=_row_sparse_table(reach),
+            table=table,
+            row_table=row_table,
             params=params,
         )
         self._last = prepared

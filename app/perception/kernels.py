@@ -291,3 +291,66 @@ def nearest_within_kernel(q, pts, keys, cell, upper):  # type: ignore[no-untyped
                     i += 1
         out[a] = math.sqrt(best) if best < upper2 else math.inf
     return out
+
+
+@numba.njit(
+    types.Tuple((float32[:, ::1], float32[:, :, :, ::1], float32[:, :, ::1]))(
+        _in(float32, 2), _in(float64, 1), _in(float64, 1), float64, float64, float64, int64, int64, int64, int64
+    ),
+    cache=True,
+    nogil=True,
+)
+def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  # type: ignore[no-untyped-def]
+    """The per-frame arrays of :meth:`app.perception.collision.CollisionChecker.prepare`.
+
+    ``reach = float32(d_eff * g)`` with ``g = g_x x_r[j] + (g_y y_r[i] + g_0)``,
+    -inf where not g > 0; the 2-D sparse table (ly, lx, Hb, Wb) of its minima over
+    ``block_px`` blocks (the border beyond the image +inf) and the column-major row
+    tables (lr, W, H); +inf where a range runs past the end. The same floats as the
+    array expressions they replace: one product and one rounding a pixel, and minima.
+    """
+    H, W = d_eff.shape
+    reach = np.empty((H, W), dtype=np.float32)
+    for i in range(H):
+        gi = g_y * y_r[i] + g_0
+        for j in range(W):
+            g = g_x * x_r[j] + gi
+            if g > 0.0:
+                reach[i, j] = np.float32(float64(d_eff[i, j]) * g)
+            else:
+                reach[i, j] = -np.inf
+    b = block_px
+    hb, wb = (H + b - 1) // b, (W + b - 1) // b
+    table = np.full((ly, lx, hb, wb), np.inf, dtype=np.float32)
+    for bi in range(hb):
+        for bj in range(wb):
+            m = np.float32(np.inf)
+            for i in range(bi * b, min(bi * b + b, H)):
+                for j in range(bj * b, min(bj * b + b, W)):
+                    if reach[i, j] < m:
+                        m = reach[i, j]
+            table[0, 0, bi, bj] = m
+    for kx in range(1, lx):
+        s = 1 << (kx - 1)
+        for bi in range(hb):
+            for bj in range(wb - s):
+                table[0, kx, bi, bj] = min(table[0, kx - 1, bi, bj], table[0, kx - 1, bi, bj + s])
+    for ky in range(1, ly):
+        s = 1 << (ky - 1)
+        for kx in range(lx):
+            for bi in range(hb - s):
+                for bj in range(wb):
+                    table[ky, kx, bi, bj] = min(table[ky - 1, kx, bi, bj], table[ky - 1, kx, bi + s, bj])
+    rows = np.empty((lr, W, H), dtype=np.float32)
+    for j in range(W):
+        for i in range(H):
+            rows[0, j, i] = reach[i, j]
+    for k in range(1, lr):
+        s = 1 << (k - 1)
+        for j in range(W - s):
+            for i in range(H):
+                rows[k, j, i] = min(rows[k - 1, j, i], rows[k - 1, j + s, i])
+        for j in range(max(W - s, 0), W):
+            for i in range(H):
+                rows[k, j, i] = np.inf
+    return reach, table, rows

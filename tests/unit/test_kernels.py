@@ -12,7 +12,13 @@ import pytest
 from app.config import CameraConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker
-from app.perception.kernels import cell_keys_kernel, check_kernel, lattice_median_kernel, nearest_within_kernel
+from app.perception.kernels import (
+    cell_keys_kernel,
+    check_kernel,
+    lattice_median_kernel,
+    nearest_within_kernel,
+    reach_tables_kernel,
+)
 from app.perception.memory import frame_returns
 from app.planning.kernels import follow_yaw_kernel, rollout_kernel, rollout_verdicts_kernel, trail_pick_kernel
 from app.planning.lqr import LawMode, design
@@ -74,6 +80,7 @@ def test_rollout_and_headings_accept_views_and_read_only_arrays() -> None:
         (trail_pick_kernel, (np.zeros((4, 3), np.float32), np.zeros(3), 0.01)),
         (lattice_median_kernel, (np.zeros((9, 9)), 3, 3, 3, 1, 0, 0.1)),
         (cell_keys_kernel, (np.zeros((2, 3), np.float32), 0.25)),
+        (reach_tables_kernel, (np.zeros((4, 4)), np.zeros(4), np.zeros(4), 0.0, 0.0, 1.0, 2, 2, 2, 3)),
         (nearest_within_kernel, (np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2), 0.3, 0.25)),
         (
             rollout_verdicts_kernel,
