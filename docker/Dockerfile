@@ -12,7 +12,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    MPLBACKEND=Agg
+    MPLBACKEND=Agg \
+    NUMBA_CACHE_DIR=/opt/depthpilot/.numba
 
 WORKDIR /opt/depthpilot
 COPY pyproject.toml README.md ./
@@ -22,8 +23,12 @@ RUN pip install . && useradd --create-home --uid 1000 pilot
 # worlds by relative path (worlds/dense_field.yaml)
 COPY missions ./missions
 COPY config ./config
-RUN mkdir -p runs && chown pilot:pilot runs
+RUN mkdir -p runs .numba && chown pilot:pilot runs .numba
 
 USER pilot
+# compile the planner's and the collision check's loops once, into a cache the
+# runtime user owns (numba skips a cache directory it cannot write), so a container
+# does not spend its first 15 s compiling
+RUN python -c "import app.planning.hybrid, app.planning.apf"
 ENTRYPOINT ["depthpilot"]
 CMD ["--help"]

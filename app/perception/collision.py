@@ -48,13 +48,12 @@ reaches x ``p_WC_x + D(r) g(r)`` in F_S (``g`` the F_S-x component of the ray), 
 pixel is clear iff that reach exceeds ``x_s`` (see :class:`PreparedFrame`). Per frame
 (:meth:`CollisionChecker.prepare`, a few ms at 640x360): the reach image, a 2-D sparse
 table of its minima over ``block_px`` blocks and 1-D sparse tables along each row.
-Per shield, vectorised over all N points:
+Per shield, in one compiled pass over the N points (:mod:`app.perception.kernels`):
 
-1. O(1) certificates: FREE when the minimum over the blocks covering the quad's
-   bounding box clears the threshold; COLLISION when the minimum over whole blocks of
-   a rectangle inscribed in the quad does not;
+1. an O(1) certificate: FREE when the minimum over the blocks covering the quad's
+   bounding box clears the threshold;
 2. the rest row by row, each pixel row of the quad being one interval of pixel centres
-   whose minimum is two look-ups;
+   whose minimum is two look-ups (stopping at the first row that proves COLLISION);
 3. shields within floating-point noise (relative 1e-6) of a tie, or seen by a camera
    looking across world x, pixel by pixel with the reference's own test.
 
