@@ -1,4 +1,13 @@
-"""The compiled per-shield loop of :meth:`app.perception.collision.CollisionChecker.check`.
+"""Compiled inner loops of the perception core.
+
+- :func:`check_kernel`: the per-shield loop of
+  :meth:`app.perception.collision.CollisionChecker.check` (below);
+- :func:`reach_tables_kernel`: the per-frame reach image and its range-minimum
+  tables (:meth:`~app.perception.collision.CollisionChecker.prepare`);
+- :func:`lattice_median_kernel`: the block medians of
+  :func:`app.perception.memory.frame_returns`;
+- :func:`cell_keys_kernel`, :func:`nearest_within_kernel`: the point memory's
+  nearest-return search (:meth:`app.perception.memory.PointMemory.distance`).
 
 A plan cycle checks a few hundred shields; vectorised over them, numpy spent most of
 its time in per-call overhead (about a hundred array operations a batch, each a few
@@ -15,9 +24,10 @@ stages documented in :mod:`app.perception.collision`:
 4. shields within floating-point noise of a tie, or seen by a camera looking across
    world x, pixel by pixel with the reference's own test.
 
-It is compiled ahead of its first call (signature given, machine code cached beside
-the module) and releases the GIL. The answer is the reference's
-(:mod:`app.perception.reference`), point for point: the property tests check it.
+Each is compiled ahead of its first call (signature given, machine code cached
+beside the module) and releases the GIL. The check's answer is the
+reference's (:mod:`app.perception.reference`), point for point: the property tests
+check it; the others give the floats of the numpy code they replaced.
 """
 
 from __future__ import annotations
@@ -28,7 +38,22 @@ import numba
 import numpy as np
 from numba import float32, float64, int8, int64, types
 
-__all__ = ["check_kernel", "lattice_median_kernel", "P_R_SW", "P_A_CW", "P_B_C", "P_R_WC", "P_P_WC", "P_SIGN", "P_PSI", "P_CAM", "N_PARAMS"]
+__all__ = [
+    "check_kernel",
+    "reach_tables_kernel",
+    "lattice_median_kernel",
+    "cell_keys_kernel",
+    "nearest_within_kernel",
+    "P_R_SW",
+    "P_A_CW",
+    "P_B_C",
+    "P_R_WC",
+    "P_P_WC",
+    "P_SIGN",
+    "P_PSI",
+    "P_CAM",
+    "N_PARAMS",
+]
 
 # layout of the float parameter vector (built once per prepared frame)
 P_R_SW = 0  # (3, 3) row-major: F_W -> F_S

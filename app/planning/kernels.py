@@ -1,16 +1,19 @@
-"""Compiled inner loops of the planner: the saturated rollout and the heading profile.
+"""Compiled inner loops of the planner.
 
-Both are scalar recurrences (each sample depends on the one before), so numpy cannot
-vectorise them; in the interpreter they cost about 15 us a sample, which made them
-the largest part of a plan cycle. They are compiled ahead of their first call (the
-signatures are given, and the machine code is cached beside the module), do no
-allocation beyond their outputs and release the GIL, so the setpoint streamer's thread
-runs while they do. The arithmetic is the interpreter's, operation for operation:
-IEEE double precision with no reassociation or fused multiply-add (numba's default),
-so the results are the same floats the hand-written Python loops gave.
+The saturated rollout, the heading profile and the trail are scalar recurrences
+(each sample depends on the one before), so numpy cannot vectorise them; in the
+interpreter the rollout cost about 6 us a sample, the largest part of a plan cycle.
+The verdicts of :func:`app.planning.patches.check_rollouts` are a short scan per
+rollout, where numpy's per-call cost dominated. All are compiled ahead of their
+first call (the signatures are given, and the machine code is cached beside the
+module), allocate nothing beyond their outputs and release the GIL, so the setpoint
+streamer's thread runs while they do. The arithmetic is the interpreter's, operation
+for operation: IEEE double precision with no reassociation or fused multiply-add
+(numba's default), so the results are the same floats the Python loops gave.
 
 Inputs are checked by the callers (:meth:`app.planning.patches.RolloutEngine.rollout`,
-:func:`app.planning.patches.follow_yaw`); these functions trust them.
+:func:`app.planning.patches.follow_yaw`, :func:`app.planning.patches.check_rollouts`);
+these functions trust them.
 """
 
 from __future__ import annotations
