@@ -4,7 +4,7 @@
   :meth:`app.perception.collision.CollisionChecker.check` (below);
 - :func:`reach_tables_kernel`: the per-frame reach image and its range-minimum
   tables (:meth:`~app.perception.collision.CollisionChecker.prepare`);
-- :func:`lattice_median_kernel`: the block medians of
+- :func:`block_returns_kernel`: the block medians and their rays of
   :func:`app.perception.memory.frame_returns`;
 - :func:`cell_keys_kernel`, :func:`nearest_within_kernel`: the point memory's
   nearest-return search (:meth:`app.perception.memory.PointMemory.distance`).
@@ -41,7 +41,7 @@ from numba import float32, float64, int8, int64, types
 __all__ = [
     "check_kernel",
     "reach_tables_kernel",
-    "lattice_median_kernel",
+    "block_returns_kernel",
     "cell_keys_kernel",
     "nearest_within_kernel",
     "P_R_SW",
@@ -237,33 +237,58 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
     return out
 
 
-@numba.njit(float64[:, ::1](_in(float32, 2), int64, int64, int64, int64, int64, float64), cache=True, nogil=True)
-def lattice_median_kernel(depth, b, h, w, g, first, min_range):  # type: ignore[no-untyped-def]
-    """(h, w): per block of side ``b``, the median of its 3 x 3 pixel lattice (float64).
+@numba.njit(
+    types.Tuple((float64[:, ::1], float64[::1]))(
+        _in(float32, 2), int64, int64, int64, int64, int64, float64, float64, float64, float64, float64, float64
+    ),
+    cache=True,
+    nogil=True,
+)
+def block_returns_kernel(depth, b, h, w, g, first, min_range, max_range, fx, fy, cx, cy):  # type: ignore[no-untyped-def]
+    """Rays scaled to depth (N, 3) in F_C and optical depths (N,) of the blocks that return.
 
-    The lattice of block (i, j) is the pixels ``(i b + first + g r, j b + first + g c)``
-    for r, c in {0, 1, 2}; NaN and values below ``min_range`` count as +inf. Used by
+    Per block (i, j) of side ``b`` (row-major order), the median of its 3 x 3 pixel
+    lattice ``(i b + first + g r, j b + first + g c)``, r, c in {0, 1, 2}, NaN and
+    values below ``min_range`` counting as +inf; a block returns when that median is
+    at most ``max_range``, on the ray of pixel ``(i b + b // 2, j b + b // 2)``. Used by
     :func:`app.perception.memory.frame_returns`.
     """
-    out = np.empty((h, w))
+    med = np.empty((h, w))
     vals = np.empty(9)
+    n = 0
     for i in range(h):
         for j in range(w):
-            n = 0
+            m = 0
             for r in range(3):
                 for c in range(3):
                     x = float(depth[i * b + first + g * r, j * b + first + g * c])
                     if not (x >= min_range):
                         x = math.inf
                     # insertion into the sorted prefix
-                    k = n
+                    k = m
                     while k > 0 and vals[k - 1] > x:
                         vals[k] = vals[k - 1]
                         k -= 1
                     vals[k] = x
-                    n += 1
-            out[i, j] = vals[4]
-    return out
+                    m += 1
+            med[i, j] = vals[4]
+            if vals[4] <= max_range:
+                n += 1
+    rays = np.empty((n, 3))
+    dz = np.empty(n)
+    a = 0
+    for i in range(h):
+        yr = (float(b // 2 + b * i) - cy) / fy
+        for j in range(w):
+            d = med[i, j]
+            if d <= max_range:
+                xr = (float(b // 2 + b * j) - cx) / fx
+                rays[a, 0] = xr * d
+                rays[a, 1] = yr * d
+                rays[a, 2] = d
+                dz[a] = d
+                a += 1
+    return rays, dz
 
 
 _KEY_BITS = 21

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
-from app.perception.kernels import cell_keys_kernel, lattice_median_kernel, nearest_within_kernel
+from app.perception.kernels import block_returns_kernel, cell_keys_kernel, nearest_within_kernel
 
 __all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
@@ -148,14 +148,20 @@ def frame_returns(
     # the median of a lattice, which no single wild pixel moves and which cuts the
     # stereo noise by about 2.4
     g = max(1, b // 3) if b >= 3 else 0
-    raw = np.asarray(frame.depth_m, dtype=np.float32)
-    d = lattice_median_kernel(raw, b, h, w, g, b // 2 - g, float(cam.min_range_m))
-    x = ((b // 2 + b * np.arange(w)) - cam.cx_px) / cam.fx_px
-    y = ((b // 2 + b * np.arange(h)) - cam.cy_px) / cam.fy_px
-    ok = d <= min(cam.max_range_m, max_range_m)
-    ii, jj = np.nonzero(ok)
-    dz = d[ii, jj]
-    rays = np.stack([x[jj] * dz, y[ii] * dz, dz], axis=1)
+    rays, dz = block_returns_kernel(
+        np.asarray(frame.depth_m, dtype=np.float32),
+        b,
+        h,
+        w,
+        g,
+        b // 2 - g,
+        float(cam.min_range_m),
+        float(min(cam.max_range_m, max_range_m)),
+        float(cam.fx_px),
+        float(cam.fy_px),
+        float(cam.cx_px),
+        float(cam.cy_px),
+    )
     R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
     return np.asarray(p_WC_W + rays @ R_WC.T, dtype=np.float64), dz
 

@@ -15,7 +15,7 @@ from app.perception.collision import CollisionChecker
 from app.perception.kernels import (
     cell_keys_kernel,
     check_kernel,
-    lattice_median_kernel,
+    block_returns_kernel,
     nearest_within_kernel,
     reach_tables_kernel,
 )
@@ -78,7 +78,7 @@ def test_rollout_and_headings_accept_views_and_read_only_arrays() -> None:
         (rollout_kernel, (0.0, np.zeros(3, np.float32), np.zeros(3), np.zeros(3), np.zeros((2, 3)), np.zeros(3), 5, np.ones(5))),
         (follow_yaw_kernel, (np.zeros((4, 3), np.float32), 0.0, 0.1, 0.1)),
         (trail_pick_kernel, (np.zeros((4, 3), np.float32), np.zeros(3), 0.01)),
-        (lattice_median_kernel, (np.zeros((9, 9)), 3, 3, 3, 1, 0, 0.1)),
+        (block_returns_kernel, (np.zeros((9, 9)), 3, 3, 3, 1, 0, 0.1, 3.0, 1.0, 1.0, 0.0, 0.0)),
         (cell_keys_kernel, (np.zeros((2, 3), np.float32), 0.25)),
         (reach_tables_kernel, (np.zeros((4, 4)), np.zeros(4), np.zeros(4), 0.0, 0.0, 1.0, 2, 2, 2, 3)),
         (nearest_within_kernel, (np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2), 0.3, 0.25)),
