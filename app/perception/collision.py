@@ -67,6 +67,7 @@ counts FREE): a yawing vehicle must use the HEADING shield, which always faces i
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -97,6 +98,7 @@ __all__ = [
     "PreparedFrame",
     "effective_depth",
     "first_collision",
+    "near_field_depth_m",
     "shield_corners_W",
     "shield_rotation_WS",
     "shield_view_state",
@@ -284,6 +286,49 @@ def shield_view_state(
     return in_view, uvz[0], uvz[1], lo, hi
 
 
+def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> float:
+    """Optical depth nearer than which the shield around the vehicle cannot be seen whole.
+
+    For a shield straight ahead of the body (its centre on the body's y and z), the
+    camera sees it whole only beyond ``(psi + |camera offset|) / tan(half fov - tilt)``
+    along each image axis, where the tilt is the angle between the optical axis and
+    F_W's x axis (pitch for the vertical, yaw for the horizontal) at capture. Nearer,
+    every such shield is OUT_OF_VIEW whatever the scene, so the first samples of a
+    rollout that starts at the vehicle (hover, take-off) always are.
+
+    Parameters
+    ----------
+    camera : CameraModel
+    shield : ShieldConfig
+    R_WB : (3, 3) ndarray
+        Body attitude at capture.
+
+    Returns
+    -------
+    float
+        Depth along the optical axis, metres.
+    """
+    R_WC, _ = camera.camera_pose_W(R_WB, np.zeros(3))
+    # tilt against the shield's normal (F_S, :func:`shield_rotation_WS`)
+    axis_W = shield_rotation_WS(shield, R_WB).T @ R_WC[:, 2]
+    elevation = abs(math.asin(max(-1.0, min(1.0, float(axis_W[2])))))
+    azimuth = abs(math.atan2(float(axis_W[1]), float(axis_W[0])))
+    half_h = math.atan((camera.width_px / 2.0) / camera.fx_px)
+    half_v = math.atan((camera.height_px / 2.0) / camera.fy_px)
+    # a camera tilted by more than its half field of view sees no shield straight
+    # ahead at any depth; keep a sliver so the bound stays finite
+    tan_h = math.tan(max(half_h - azimuth, 0.05))
+    tan_v = math.tan(max(half_v - elevation, 0.05))
+    off = camera.p_BC_B
+    return float(
+        max(
+            (shield.psi_y_m + abs(off[1])) / tan_h,
+            (shield.psi_z_m + abs(off[2])) / tan_v,
+            camera.min_range_m,
+        )
+    )
+
+
 @dataclass(frozen=True, eq=False)
 class PreparedFrame:
     """Per-frame precomputation of :class:`CollisionChecker` (build with ``prepare``).
@@ -315,6 +360,8 @@ class PreparedFrame:
         F_W -> F_S rotation; query points enter as ``R_SW @ q_W``.
     R_WS : (3, 3) float
         Its inverse, :func:`shield_rotation_WS` of the capture attitude.
+    near_field_m : float
+        :func:`near_field_depth_m` at the capture attitude.
     A_CW : (3, 3) float
         Shield-frame-to-camera rotation, ``p_C = A_CW @ p_S + b_C``.
     b_C : (3,) float
@@ -342,6 +389,7 @@ class PreparedFrame:
     sign: float
     R_SW: NDArray[np.float64]
     R_WS: NDArray[np.float64]
+    near_field_m: float
     A_CW: NDArray[np.float64]
     b_C: NDArray[np.float64]
     R_WC: NDArray[np.float64]
@@ -468,6 +516,7 @@ class CollisionChecker:
             sign=sign,
             R_SW=R_SW,
             R_WS=R_WS,
+            near_field_m=near_field_depth_m(cam, self.shield, frame.R_WB),
             A_CW=A_CW,
             b_C=b_C,
             R_WC=R_WC,

@@ -23,7 +23,7 @@ the fields flown are vertical, and altitude is the attraction's.
 
 Waypoints are produced at ``waypoint_rate_hz`` (2 Hz as in the thesis): ``step_m``
 ahead of the planned position along the force direction (far enough to be in the
-camera's view beyond the near field of :func:`app.planning.patches.near_field_depth_m`),
+camera's view beyond the near field of :func:`app.perception.collision.near_field_depth_m`),
 not beyond the goal plane, and never farther than the aim point. The vehicle does not
 yaw, so a direction the forward camera cannot check is turned back, on its own side,
 until the waypoint is within ``max_heading_deg`` of the camera axis as seen from the

@@ -91,6 +91,7 @@ from app.planning.patches import (
     RolloutEngine,
     check_rollout,
     check_rollouts,
+    finite3,
     follow_yaw,
     retrace,
     stop_along,
@@ -277,13 +278,6 @@ class HybridState:
     route_until_m: float | None = None
 
 
-def _finite3(name: str, x: NDArray[np.float64]) -> NDArray[np.float64]:
-    a = np.asarray(x, dtype=float)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
-        raise PlanningError(f"{name} must be a finite 3-vector, got {x!r}")
-    return a
-
-
 class HybridPlanner:
     """The GOAL/ESCAPE/DONE receding-horizon planner (implements ``Planner``).
 
@@ -383,7 +377,7 @@ class HybridPlanner:
         if not all(math.isfinite(c) for c in (goal.x_m, goal.y_m, goal.z_m)):
             raise PlanningError(f"goal must be finite, got {goal!r}")
         now = float(vehicle_state.stamp_s)
-        p = _finite3("vehicle_state.p_W", vehicle_state.p_W)
+        p = finite3("vehicle_state.p_W", vehicle_state.p_W)
         return HybridState(
             mode=Mode.GOAL,
             goal=goal,
@@ -408,8 +402,8 @@ class HybridPlanner:
         now = float(vehicle_state.stamp_s)
         if not math.isfinite(now):
             raise PlanningError(f"vehicle_state.stamp_s must be finite, got {now!r}")
-        p_veh = _finite3("vehicle_state.p_W", vehicle_state.p_W)
-        v_veh = _finite3("vehicle_state.v_W", vehicle_state.v_W)
+        p_veh = finite3("vehicle_state.p_W", vehicle_state.p_W)
+        v_veh = finite3("vehicle_state.v_W", vehicle_state.v_W)
         events: list[Event] = []
 
         # progress toward the goal, measured on the vehicle (not the plan)
@@ -443,9 +437,9 @@ class HybridPlanner:
                 a_veh = stop.a_W[min(int(np.searchsorted(stop.t_s, now)), len(stop) - 1)].copy()
         elif queue_end is not None and queue_end.t_s >= now - self.cfg.t_s_s:
             t0 = float(queue_end.t_s)
-            p0 = _finite3("queue_end.p_W", queue_end.p_W)
-            v0 = _finite3("queue_end.v_W", queue_end.v_W)
-            a0 = _finite3("queue_end.a_W", queue_end.a_W)
+            p0 = finite3("queue_end.p_W", queue_end.p_W)
+            v0 = finite3("queue_end.v_W", queue_end.v_W)
+            a0 = finite3("queue_end.a_W", queue_end.a_W)
             yaw0 = float(queue_end.yaw_rad)
             if t0 - now > self.cfg.replan_lead_s:
                 state = replace(state, last_ok_s=now)

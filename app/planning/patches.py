@@ -26,7 +26,6 @@ would dominate: it is compiled (:mod:`app.planning.kernels`).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
 
@@ -36,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from app.config import LimitsConfig, PlannerConfig, ShieldConfig
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.collision import CollisionChecker, CollisionState, shield_rotation_WS
+from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.memory import PointMemory
 from app.planning.kernels import follow_yaw_kernel, rollout_kernel, rollout_verdicts_kernel
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
@@ -49,7 +48,6 @@ __all__ = [
     "check_rollout",
     "check_rollouts",
     "follow_yaw",
-    "near_field_depth_m",
     "horizon_steps",
     "retrace",
     "stop_along",
@@ -170,15 +168,15 @@ class RolloutEngine:
         Rollout
             ``n_steps + 1`` samples.
         """
-        p0 = _vector3("p0_W", p0_W)
-        v0 = _vector3("v0_W", v0_W)
-        ref = _vector3("reference_W", reference_W)
+        p0 = finite3("p0_W", p0_W)
+        v0 = finite3("v0_W", v0_W)
+        ref = finite3("reference_W", reference_W)
         if not math.isfinite(t0_s):
             raise PlanningError(f"t0_s must be finite, got {t0_s!r}")
         n = self.n_total if n_steps is None else int(n_steps)
         if n < 1:
             raise PlanningError(f"n_steps must be >= 1, got {n}")
-        a0 = _NO_ACCELERATION if a0_W is None else _vector3("a0_W", a0_W)
+        a0 = _NO_ACCELERATION if a0_W is None else finite3("a0_W", a0_W)
         t, P, V, A = rollout_kernel(float(t0_s), p0, v0, ref, self._gains[mode], a0, n, self._limits)
         return Rollout(mode=mode, t_s=t, p_W=P, v_W=V, a_W=A, reference_W=ref)
 
@@ -186,65 +184,12 @@ class RolloutEngine:
 _NO_ACCELERATION = np.full(3, math.nan)  # the kernel's "unknown" (it never writes its inputs)
 
 
-def _vector3(name: str, x: ArrayLike) -> NDArray[np.float64]:
-    """``x`` as a new contiguous float (3,) array; PlanningError unless a finite 3-vector."""
+def finite3(name: str, x: ArrayLike) -> NDArray[np.float64]:
+    """``x`` as a new contiguous float (3,) array; PlanningError naming ``name`` unless a finite 3-vector."""
     a = np.array(x, dtype=float)
     if a.shape != (3,) or not all(map(math.isfinite, a.tolist())):
         raise PlanningError(f"{name} must be a finite 3-vector, got {a!r}")
     return a
-
-
-def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> float:
-    """Optical depth nearer than which the shield around the vehicle cannot be seen whole.
-
-    For a shield straight ahead of the body (its centre on the body's y and z), the
-    camera sees it whole only beyond ``(psi + |camera offset|) / tan(half fov - tilt)``
-    along each image axis, where the tilt is the angle between the optical axis and
-    F_W's x axis (pitch for the vertical, yaw for the horizontal) at capture. Nearer,
-    every such shield is OUT_OF_VIEW whatever the scene, so the first samples of a
-    rollout that starts at the vehicle (hover, take-off) always are.
-
-    Parameters
-    ----------
-    camera : CameraModel
-    shield : ShieldConfig
-    R_WB : (3, 3) ndarray
-        Body attitude at capture.
-
-    Returns
-    -------
-    float
-        Depth along the optical axis, metres.
-    """
-    R_WC, _ = camera.camera_pose_W(R_WB, np.zeros(3))
-    # tilt against the shield's normal (F_S, :func:`shield_rotation_WS`)
-    axis_W = shield_rotation_WS(shield, R_WB).T @ R_WC[:, 2]
-    elevation = abs(math.asin(max(-1.0, min(1.0, float(axis_W[2])))))
-    azimuth = abs(math.atan2(float(axis_W[1]), float(axis_W[0])))
-    half_h = math.atan((camera.width_px / 2.0) / camera.fx_px)
-    half_v = math.atan((camera.height_px / 2.0) / camera.fy_px)
-    # a camera tilted by more than its half field of view sees no shield straight
-    # ahead at any depth; keep a sliver so the bound stays finite
-    tan_h = math.tan(max(half_h - azimuth, 0.05))
-    tan_v = math.tan(max(half_v - elevation, 0.05))
-    off = camera.p_BC_B
-    return float(
-        max(
-            (shield.psi_y_m + abs(off[1])) / tan_h,
-            (shield.psi_z_m + abs(off[2])) / tan_v,
-            camera.min_range_m,
-        )
-    )
-
-
-@functools.lru_cache(maxsize=8)
-def _near_field_cached(camera: CameraModel, shield: ShieldConfig, R_WB_bytes: bytes) -> float:
-    return near_field_depth_m(camera, shield, np.frombuffer(R_WB_bytes).reshape(3, 3))
-
-
-def _near_field_of(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> float:
-    """:func:`near_field_depth_m`, computed once per attitude (a frame is checked many times)."""
-    return _near_field_cached(camera, shield, np.ascontiguousarray(R_WB, dtype=float).tobytes())
 
 
 @dataclass(frozen=True, eq=False)
@@ -281,8 +226,8 @@ def check_rollout(
 
     Samples are checked in one call; the first sample that is not FREE decides.
     Leading samples that are OUT_OF_VIEW while their shield is nearer to the camera
-    than the near field (:func:`near_field_depth_m`) are the vehicle's immediate
-    surroundings, which no camera of this field of view can show whole and which the
+    than the near field (:func:`~app.perception.collision.near_field_depth_m`) are
+    the vehicle's immediate surroundings, which no camera of this field of view can show whole and which the
     previous patch's T_safety tail was checked through from an earlier frame: they are
     skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
     (psi_y / 2, psi_z / 2) of the vehicle's position at capture or of the rollout's
@@ -314,9 +259,10 @@ def check_rollouts(
     states_all = checker.check(frame, p_all)
     r_mem = memory.radius_m if memory is not None else 0.0
     d_mem = memory.distance(p_all, r_mem) if memory is not None else None
-    near_field_m = _near_field_of(frame.camera, checker.shield, frame.R_WB)
+    pf = checker.prepare(frame)
+    near_field_m = pf.near_field_m
     sh = checker.shield
-    R_WS = checker.prepare(frame).R_WS
+    R_WS = pf.R_WS
     p_shield = p_all + sh.psi_x_m * R_WS[:, 0]
     z_all = frame.camera.world_to_camera(p_shield, frame.R_WB, frame.p_WB_W)[:, 2]
     # offsets sideways and vertically in the shield frame (F_W for the thesis's shield)

@@ -10,10 +10,10 @@ import pytest
 from app.config import CameraConfig, LimitsConfig, PlannerConfig, ShieldConfig
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.collision import CollisionChecker, CollisionState
-from app.planning.lqr import LawMode, design
+from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
 from app.perception.memory import PointMemory
-from app.planning.patches import RolloutEngine, check_rollout, check_rollouts, near_field_depth_m, stop_along
+from app.planning.lqr import LawMode, design
+from app.planning.patches import RolloutEngine, check_rollout, check_rollouts, stop_along
 from app.planning.trajectory import Trajectory
 
 CFG = PlannerConfig()
