@@ -600,6 +600,12 @@ class Supervisor:
         if isinstance(cmd, Finish):
             self._log("finish", {"outcome": cmd.outcome.value, **dict(cmd.report)})
             return cmd
+        if self._fs_state.done:
+            # a terminal failsafe has decided and its stop owns the vehicle (the task
+            # that decided it is ending the flight): the mission commands nothing more,
+            # or a Land it sent on seeing the same mode change would fly after a release
+            self._log("command_refused", {"command": type(cmd).__name__, "why": "failsafe in charge"})
+            return None
         if isinstance(cmd, (Hold, Land)):
             # the mission lands when the autopilot leaves offboard; if someone else took
             # it, the failsafe policy (release: command nothing) must decide first
