@@ -226,9 +226,9 @@ class ApfPlanner:
         self.band_m = 2.0 * shield.psi_z_m
 
     def at_goal(self, goal: Goal, p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> bool:
-        """On the goal plane x = x_g at about zero velocity (as the hybrid's DONE guard)."""
+        """On or past the goal plane x = x_g at about zero velocity (as the hybrid's DONE guard)."""
         return bool(
-            abs(p_W[0] - goal.x_m) <= self.cfg.goal_tolerance_m
+            goal.reached(float(p_W[0]), self.cfg.goal_tolerance_m)
             and np.linalg.norm(v_W) <= self.cfg.stop_speed_m_s
         )
 

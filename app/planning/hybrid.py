@@ -18,8 +18,8 @@
   - ESCAPE -> GOAL (an extension, ``escape.exit_when_goal_free``): the GOAL rollout
     from the planned state is checked FREE, so the way on to the goal is open and
     the vehicle need not stop at the escape point; that rollout is the patch flown;
-  - GOAL -> DONE at the goal plane ``|x - x_g| <= goal_tolerance_m`` at about zero
-    velocity.
+  - GOAL -> DONE on or past the goal plane, ``x >= x_g - goal_tolerance_m``, at
+    about zero velocity.
   - ESCAPE -> ESCAPE (an extension): no admissible rollout toward the escape point
     (a collision predicted on the way, or the way left the view while the GOAL
     rollout collides) searches again from the new collision point; an escape point
@@ -324,9 +324,9 @@ class HybridPlanner:
     # ------------------------------------------------------------------ guards
 
     def at_goal(self, goal: Goal, p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> bool:
-        """G(GOAL -> DONE): on the goal plane x = x_g, at about zero velocity."""
+        """G(GOAL -> DONE): on or past the goal plane x = x_g, at about zero velocity."""
         return bool(
-            abs(p_W[0] - goal.x_m) <= self.cfg.goal_tolerance_m
+            goal.reached(float(p_W[0]), self.cfg.goal_tolerance_m)
             and np.linalg.norm(v_W) <= self.cfg.stop_speed_m_s
         )
 
@@ -716,7 +716,7 @@ class HybridPlanner:
         p, v = rollout.p_W[1 : n_h + 1], rollout.v_W[1 : n_h + 1]
         slow = np.einsum("ij,ij->i", v, v) <= self.cfg.stop_speed_m_s**2
         if state.mode is Mode.GOAL:
-            there = np.abs(p[:, 0] - state.goal.x_m) <= self.cfg.goal_tolerance_m
+            there = state.goal.reached(p[:, 0], self.cfg.goal_tolerance_m)
         else:
             d = p - state.reference_W
             there = np.einsum("ij,ij->i", d, d) <= self.cfg.goal_tolerance_m**2

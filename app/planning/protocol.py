@@ -49,6 +49,9 @@ __all__ = [
 class Goal:
     """The goal of an obstacle-field flight: the plane x = x_m, aimed at (y_m, z_m).
 
+    The plane is approached from smaller x (the mission puts it ahead of the start),
+    so a vehicle that has crossed it has reached it (:meth:`reached`).
+
     Attributes
     ----------
     x_m : float
@@ -67,6 +70,17 @@ class Goal:
     def p_W(self) -> NDArray[np.float64]:
         """(3,) the aim point on the goal plane, metres."""
         return np.array([self.x_m, self.y_m, self.z_m])
+
+    def reached(self, x_m: NDArray[np.float64] | float, tolerance_m: float) -> NDArray[np.bool_] | bool:
+        """On or past the goal plane: ``x >= x_g - tolerance_m`` (elementwise for arrays).
+
+        Past it counts: a vehicle that overshot the plane and stopped beyond it has
+        crossed it, and flying back to ``|x - x_g| <= tolerance`` would be backwards,
+        out of the forward camera's view.
+        """
+        if isinstance(x_m, np.ndarray):
+            return x_m >= self.x_m - tolerance_m
+        return bool(x_m >= self.x_m - tolerance_m)
 
     @classmethod
     def from_mission(cls, mission: ObstacleFieldMission) -> "Goal":

@@ -105,11 +105,16 @@ def test_no_patch_while_the_queue_reaches_beyond_the_replan_lead() -> None:
         (0.0, 0.0, True),
         (CFG.goal_tolerance_m - 1e-6, 0.0, True),
         (-(CFG.goal_tolerance_m - 1e-6), CFG.stop_speed_m_s - 1e-6, True),
-        (CFG.goal_tolerance_m + 1e-6, 0.0, False),
+        (-(CFG.goal_tolerance_m + 1e-6), 0.0, False),
+        # past the plane is on the far side of it: crossed (an overshoot that stopped
+        # beyond it need not fly back, out of the forward camera's view)
+        (CFG.goal_tolerance_m + 1e-6, 0.0, True),
+        (2.0, 0.0, True),
+        (2.0, CFG.stop_speed_m_s + 1e-6, False),
         (0.0, CFG.stop_speed_m_s + 1e-6, False),
     ],
 )
-def test_goal_guard_fires_exactly_on_the_goal_plane_at_rest(dx: float, speed: float, fires: bool) -> None:
+def test_goal_guard_fires_on_or_past_the_goal_plane_at_rest(dx: float, speed: float, fires: bool) -> None:
     pl = _planner()
     st = pl.initial_state(_vs(0.0), GOAL)
     p = (GOAL.x_m + dx, 1.0, 1.5)  # any y: the goal is the plane
