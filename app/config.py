@@ -210,7 +210,8 @@ class EscapeConfig(_Model):
 
         planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
                            margin_steps: 0, margin_planes: 0, exit_when_goal_free: false,
-                           backout_m: 0.0, yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0}}
+                           backout_m: 0.0, yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0,
+                           near_climb_deg: 0.0}}
     """
 
     directions: Literal[4, 8] = 8
@@ -261,6 +262,14 @@ class EscapeConfig(_Model):
     # (degrees, the goal line's side first), and search from each view before
     # backing out (0: no scan, the thesis)
     yaw_scan_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 75.0
+    # the GOAL law's aim (the goal, or the route's aim) climbs or descends no steeper
+    # than this (degrees) from a rollout start inside the camera's near field (at
+    # rest, or creeping: the start is the vehicle or just ahead of it). Just past the
+    # near field (the shield plane 0.48 m from the lens for the default camera and
+    # shield) the shield's edges are a few centimetres inside the vertical half field
+    # of view (29 deg for 640x360 at 90 deg across), so only about 3 deg keeps the
+    # rollout in view; from farther ahead the aim is not moved (0: off, the thesis)
+    near_climb_deg: Annotated[float, Field(ge=0.0, le=80.0)] = 3.0
 
     @classmethod
     def thesis(cls) -> "EscapeConfig":
@@ -276,6 +285,7 @@ class EscapeConfig(_Model):
             backout_m=0.0,
             yaw_follow_speed_m_s=0.0,
             yaw_scan_deg=0.0,
+            near_climb_deg=0.0,
         )
 
 
@@ -339,7 +349,8 @@ class RouteConfig(_Model):
     lateral_weight: NonNegFloat = 0.5
     # the aim's altitude moves toward the goal's at most this steeply from the start
     # (degrees): well inside the camera's vertical half field of view (29 deg for
-    # 640x360 at 90 deg across), so the rollouts toward it stay in view
+    # 640x360 at 90 deg across), so the rollouts toward it stay in view (from a
+    # start in the near field, escape.near_climb_deg applies)
     max_climb_deg: Annotated[float, Field(gt=0.0, le=80.0)] = 15.0
 
 

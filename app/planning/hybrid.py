@@ -62,7 +62,15 @@ near the goal's altitude is kept in a 2-D map for the whole flight
 patch for ``escape.backout_after_s``), the GOAL law's reference is the aim point of
 the shortest route to the goal plane round what has been seen, found again every
 ``route.replan_s``, until the vehicle is ``route.release_m`` closer to the goal; a
-shorter route counts as progress. Everything flown is still checked as above.
+shorter route counts as progress. The step that engages the route neither turns nor
+backs out, so that the next one, with the route found, checks the way to its aim and
+scans toward it first. Everything flown is still checked as above.
+
+Climb from rest (an extension, ``escape.near_climb_deg``, off in the thesis preset):
+from a rollout start inside the camera's near field (at rest, or creeping) the GOAL
+law's aim climbs or descends no steeper than that angle; a steeper straight climb
+leaves the vertical field of view just past the near field, and every rollout
+toward the aim would be OUT_OF_VIEW.
 
 "Stuck" (thesis Fig. 5.13) is no admissible patch, or no progress toward the goal
 (``goal_tolerance_m`` closer, or a route that much shorter), for
@@ -81,7 +89,7 @@ from numpy.typing import NDArray
 from app.config import PlannerConfig, ShieldConfig, ShieldFacing
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.collision import CollisionChecker, CollisionState
+from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
 from app.planning.kernels import trail_pick_kernel
@@ -112,7 +120,7 @@ from app.planning.protocol import (
     TailQueued,
     stuck_reason,
 )
-from app.planning.route import Route, SeenMap, find_route
+from app.planning.route import Route, SeenMap, climb_limited, find_route
 from app.planning.stability import lyapunov_matrix, lyapunov_value
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
@@ -314,6 +322,10 @@ class HybridPlanner:
         if self.yawing and shield.facing is not ShieldFacing.HEADING:
             shield = shield.model_copy(update={"facing": ShieldFacing.HEADING})
         self.checker = CollisionChecker(camera, shield)
+        # the near field of a level camera, and how far a sample's shield plane lies
+        # ahead of the lens (for the climb limit of :meth:`_aim`)
+        self._near_m = near_field_depth_m(camera, shield, np.eye(3))
+        self._shield_ahead_m = shield.psi_x_m - float(camera.p_BC_B[0])
         self.yaw_rad = float(yaw_rad)
         self.yaw_rate_rad_s = math.radians(ecfg.yaw_rate_max_deg_s)
         self.P = {
@@ -462,7 +474,7 @@ class HybridPlanner:
             state, routed = self._perceive(state, frame, now, p0, dist)
             if routed is not None:
                 events.append(routed)
-        aim = self._aim(state)
+        aim = self._aim(state, p0, p_veh, float(vehicle_state.yaw_rad))
         if state.mode is Mode.GOAL:
             state = replace(state, reference_W=aim)
 
@@ -550,9 +562,30 @@ class HybridPlanner:
 
     # ------------------------------------------------------------------ helpers
 
-    def _aim(self, state: HybridState) -> NDArray[np.float64]:
-        """The GOAL law's reference: the route's aim point, or the goal aim point."""
-        return state.route.aim_W if state.route is not None else state.goal.p_W
+    def _aim(
+        self,
+        state: HybridState,
+        p0_W: NDArray[np.float64] | None = None,
+        p_veh_W: NDArray[np.float64] | None = None,
+        yaw_veh_rad: float = 0.0,
+    ) -> NDArray[np.float64]:
+        """The GOAL law's reference: the route's aim point, or the goal aim point.
+
+        Given the rollout's start ``p0_W`` and the vehicle (``p_veh_W``, heading
+        ``yaw_veh_rad``): from a start whose shield lies inside the camera's near
+        field, the aim's altitude is moved toward the start's until it is no steeper
+        than ``escape.near_climb_deg`` (see :class:`~app.config.EscapeConfig`).
+        """
+        aim = state.route.aim_W if state.route is not None else state.goal.p_W
+        climb = self.cfg.escape.near_climb_deg
+        if climb <= 0.0 or p0_W is None or p_veh_W is None:
+            return aim
+        # the start's shield plane, ahead of the lens along the heading
+        yaw = yaw_veh_rad if self.yawing and math.isfinite(yaw_veh_rad) else self.yaw_rad
+        ahead = float((p0_W[0] - p_veh_W[0]) * math.cos(yaw) + (p0_W[1] - p_veh_W[1]) * math.sin(yaw))
+        if ahead + self._shield_ahead_m >= self._near_m:
+            return aim
+        return climb_limited(p0_W, aim, climb)
 
     def _perceive(
         self, state: HybridState, frame: DepthFrame, now: float, p0_W: NDArray[np.float64], dist_m: float
@@ -771,8 +804,11 @@ class HybridPlanner:
             # been seen, until the vehicle is release_m closer to the goal
             until = float(np.linalg.norm(state.goal.p_W - p0_W)) - rcfg.release_m
             if state.route_until_m is None:
+                # the next step finds the route and checks the way to its aim first; a
+                # scan or back-out now would look toward the goal instead
                 state = replace(state, route_until_m=until, route_s=-math.inf, best_route_m=math.inf)
-            elif until < state.route_until_m:
+                return self._stuck_check(state, now, None, events)
+            if until < state.route_until_m:
                 state = replace(state, route_until_m=until)
         # a turn only from a vehicle that has settled: one still creeping at the stop
         # speed (the autopilot's velocity integrator winds up in flight) drifts on

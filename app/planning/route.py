@@ -36,7 +36,7 @@ from scipy.sparse.csgraph import dijkstra
 from app.config import RouteConfig
 from app.errors import PlanningError
 
-__all__ = ["Route", "SeenMap", "find_route"]
+__all__ = ["Route", "SeenMap", "climb_limited", "find_route"]
 
 # cell keys packed into one int64: 31 bits a component (+-1e9 cells)
 _BITS = 31
@@ -257,12 +257,16 @@ def find_route(
     # why the climb is limited: a vehicle that escaped low toward an aim a metre
     # ahead at the goal's altitude asks rollouts steeper than the camera's vertical
     # field of view; they are all OUT_OF_VIEW, and it stays blocked where it is
-    z0 = float(np.asarray(p_W, dtype=float)[2])
-    rise = float(np.hypot(*(aim - p))) * math.tan(math.radians(cfg.max_climb_deg))
-    z_aim = z0 + float(np.clip(g[2] - z0, -rise, rise))
     return Route(
         path_W=path,
         length_m=length,
-        aim_W=np.array([aim[0], aim[1], z_aim]),
+        aim_W=climb_limited(np.asarray(p_W, dtype=float), np.array([aim[0], aim[1], g[2]]), cfg.max_climb_deg),
         direct=direct,
     )
+
+
+def climb_limited(p_W: NDArray[np.float64], aim_W: NDArray[np.float64], max_climb_deg: float) -> NDArray[np.float64]:
+    """``aim_W`` with its altitude moved toward ``p_W``'s until it is no steeper than ``max_climb_deg`` from it."""
+    rise = float(np.hypot(aim_W[0] - p_W[0], aim_W[1] - p_W[1])) * math.tan(math.radians(max_climb_deg))
+    z0 = float(p_W[2])
+    return np.array([aim_W[0], aim_W[1], z0 + float(np.clip(aim_W[2] - z0, -rise, rise))])

@@ -540,3 +540,57 @@ def test_without_a_block_the_route_is_never_looked_for() -> None:
     assert patch is not None and st.route is None and st.route_until_m is None
     assert st.seen_map is not None and len(st.seen_map) > 0  # the map is kept all the same
     assert not any(isinstance(e, RoutePlanned) for e in events)
+
+
+# ------------------------------------------------------------------ climb from rest
+
+
+def test_from_rest_the_goal_aim_climbs_no_steeper_than_the_near_field_allows() -> None:
+    # 0.5 m below a goal plane 3 m ahead: the straight climb (9.5 deg) leaves the
+    # camera's vertical view just past the near field, from rest where the rollout
+    # starts at the vehicle; the aim is lowered to the allowed slope, and flown
+    goal = Goal(3.0, 0.0, 1.5)
+    p = (0.0, 0.0, 1.0)
+    off = _planner(PlannerConfig(escape=FIXED.model_copy(update={"near_climb_deg": 0.0}), route=NO_ROUTE))
+    st, patch, events = off.step(off.initial_state(_vs(0.0, p), goal), _vs(0.0, p), _render(p), None)
+    assert patch is None
+    assert any(isinstance(e, PatchDiscarded) and e.reason is DiscardReason.OUT_OF_VIEW for e in events)
+    pl = _planner()
+    st, patch, events = pl.step(pl.initial_state(_vs(0.0, p), goal), _vs(0.0, p), _render(p), None)
+    assert patch is not None and st.mode is Mode.GOAL
+    rise = 3.0 * np.tan(np.radians(CFG.escape.near_climb_deg))
+    np.testing.assert_allclose(st.reference_W, (3.0, 0.0, 1.0 + rise))
+    # from a start well ahead of the vehicle (in flight) the aim is the goal itself
+    q = (1.0, 0.0, 1.0)
+    st, patch, _ = pl.step(pl.initial_state(_vs(0.0, p), goal), _vs(0.0, p, (1.0, 0, 0)), _render(p), _qe(0.01, q, (1.0, 0, 0)))
+    np.testing.assert_array_equal(st.reference_W, goal.p_W)
+
+
+def test_the_thesis_preset_aims_straight_at_the_goal_from_rest() -> None:
+    goal = Goal(3.0, 0.0, 1.5)
+    p = (0.0, 0.0, 1.0)
+    pl = _planner(THESIS)
+    st, _, _ = pl.step(pl.initial_state(_vs(0.0, p), goal), _vs(0.0, p), _render(p), None)
+    np.testing.assert_array_equal(st.reference_W, goal.p_W)
+
+
+def test_when_the_route_engages_the_next_look_is_toward_its_aim() -> None:
+    # a yawing planner blocked at rest: the step that engages the route neither scans
+    # nor backs out; the next one finds the route, and its first scan heads toward
+    # the route's aim, not the goal
+    pl = _planner(PlannerConfig())
+    st = pl.initial_state(_vs(0.0), GOAL)
+    frame = _render((0, 0, 1.5), boxes=WIDE)
+    st, patch, _ = pl.step(st, _vs(0.0), frame, None)
+    assert patch is None
+    t = 1.5 * CFG.escape.backout_after_s
+    st, patch, events = pl.step(st, _vs(t), frame, None)
+    assert st.route_until_m is not None and st.route is None and patch is None
+    assert not any(isinstance(e, (YawScan, BackedOut)) for e in events)
+    st, patch, events = pl.step(st, _vs(t + 0.1), frame, None)
+    assert st.route is not None and not st.route.direct
+    scans = [e for e in events if isinstance(e, YawScan)]
+    assert len(scans) == 1 and patch is not None  # the turn in place
+    d = st.route.aim_W - np.array([0.0, 0.0, 1.5])
+    assert d[1] > 1.0  # round the box's end: well off the goal heading (0)
+    assert scans[0].yaw_to_rad == pytest.approx(np.arctan2(d[1], d[0]), abs=1e-6)
