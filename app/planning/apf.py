@@ -269,7 +269,8 @@ class ApfPlanner:
         length = min(a.step_m, float(np.linalg.norm(goal.p_W - p_W)))
         room_m = goal.x_m - float(p_W[0])
         if room_m <= 0.0:
-            # past the goal plane: back onto it, where the goal test waits
+            # past the goal plane and still moving (at rest there the goal test has
+            # already fired): back onto it
             return np.array([goal.x_m, p_W[1], p_W[2]])
         if u[0] * length > room_m:
             length = room_m / u[0]

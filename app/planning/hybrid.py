@@ -88,6 +88,7 @@ from numpy.typing import NDArray
 
 from app.config import PlannerConfig, ShieldConfig, ShieldFacing
 from app.errors import PlanningError
+from app.frames import rot_z
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
@@ -322,9 +323,9 @@ class HybridPlanner:
         if self.yawing and shield.facing is not ShieldFacing.HEADING:
             shield = shield.model_copy(update={"facing": ShieldFacing.HEADING})
         self.checker = CollisionChecker(camera, shield)
-        # the near field of a level camera, and how far a sample's shield plane lies
-        # ahead of the lens (for the climb limit of :meth:`_aim`)
-        self._near_m = near_field_depth_m(camera, shield, np.eye(3))
+        # the near field of a level camera at the planner's heading, and how far a
+        # sample's shield plane lies ahead of the lens (for the climb limit of :meth:`_aim`)
+        self._near_m = near_field_depth_m(camera, shield, rot_z(float(yaw_rad)))
         self._shield_ahead_m = shield.psi_x_m - float(camera.p_BC_B[0])
         self.yaw_rad = float(yaw_rad)
         self.yaw_rate_rad_s = math.radians(ecfg.yaw_rate_max_deg_s)
