@@ -324,7 +324,7 @@ class HybridPlanner:
             shield = shield.model_copy(update={"facing": ShieldFacing.HEADING})
         self.checker = CollisionChecker(camera, shield)
         # the near field of a level camera at the planner's heading, and how far a
-        # sample's shield plane lies ahead of the lens (for the climb limit of :meth:`_aim`)
+        # sample's shield plane lies ahead of the lens (for the climb limit of :meth:`_near_climb`)
         self._near_m = near_field_depth_m(camera, shield, rot_z(float(yaw_rad)))
         self._shield_ahead_m = shield.psi_x_m - float(camera.p_BC_B[0])
         self.yaw_rad = float(yaw_rad)
@@ -475,7 +475,7 @@ class HybridPlanner:
             state, routed = self._perceive(state, frame, now, p0, dist)
             if routed is not None:
                 events.append(routed)
-        aim = self._aim(state, p0, p_veh, float(vehicle_state.yaw_rad))
+        aim = self._near_climb(self._aim(state), p0, p_veh, float(vehicle_state.yaw_rad))
         if state.mode is Mode.GOAL:
             state = replace(state, reference_W=aim)
 
@@ -563,30 +563,28 @@ class HybridPlanner:
 
     # ------------------------------------------------------------------ helpers
 
-    def _aim(
-        self,
-        state: HybridState,
-        p0_W: NDArray[np.float64] | None = None,
-        p_veh_W: NDArray[np.float64] | None = None,
-        yaw_veh_rad: float = 0.0,
-    ) -> NDArray[np.float64]:
-        """The GOAL law's reference: the route's aim point, or the goal aim point.
+    def _aim(self, state: HybridState) -> NDArray[np.float64]:
+        """The GOAL law's reference: the route's aim point, or the goal aim point."""
+        return state.route.aim_W if state.route is not None else state.goal.p_W
 
-        Given the rollout's start ``p0_W`` and the vehicle (``p_veh_W``, heading
-        ``yaw_veh_rad``): from a start whose shield lies inside the camera's near
-        field, the aim's altitude is moved toward the start's until it is no steeper
-        than ``escape.near_climb_deg`` (see :class:`~app.config.EscapeConfig`).
+    def _near_climb(
+        self, aim_W: NDArray[np.float64], p0_W: NDArray[np.float64], p_veh_W: NDArray[np.float64], yaw_veh_rad: float
+    ) -> NDArray[np.float64]:
+        """``aim_W`` as flown from the rollout start ``p0_W`` (the vehicle at ``p_veh_W``, heading ``yaw_veh_rad``).
+
+        From a start whose shield lies inside the camera's near field, the aim's
+        altitude is moved toward the start's until it is no steeper than
+        ``escape.near_climb_deg`` (see :class:`~app.config.EscapeConfig`).
         """
-        aim = state.route.aim_W if state.route is not None else state.goal.p_W
         climb = self.cfg.escape.near_climb_deg
-        if climb <= 0.0 or p0_W is None or p_veh_W is None:
-            return aim
+        if climb <= 0.0:
+            return aim_W
         # the start's shield plane, ahead of the lens along the heading
         yaw = yaw_veh_rad if self.yawing and math.isfinite(yaw_veh_rad) else self.yaw_rad
         ahead = float((p0_W[0] - p_veh_W[0]) * math.cos(yaw) + (p0_W[1] - p_veh_W[1]) * math.sin(yaw))
         if ahead + self._shield_ahead_m >= self._near_m:
-            return aim
-        return climb_limited(p0_W, aim, climb)
+            return aim_W
+        return climb_limited(p0_W, aim_W, climb)
 
     def _perceive(
         self, state: HybridState, frame: DepthFrame, now: float, p0_W: NDArray[np.float64], dist_m: float
