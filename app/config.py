@@ -211,7 +211,7 @@ class EscapeConfig(_Model):
         planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
                            margin_steps: 0, margin_planes: 0, exit_when_goal_free: false,
                            backout_m: 0.0, yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0,
-                           near_climb_deg: 0.0}}
+                           face_from_rest_deg: 0.0, near_climb_deg: 0.0}}
     """
 
     directions: Literal[4, 8] = 8
@@ -241,7 +241,8 @@ class EscapeConfig(_Model):
     # FREE candidates whose rollouts are collision-checked per escape search
     max_rollouts: Annotated[int, Field(ge=1, le=32)] = 6
     # ESCAPE -> GOAL also when the GOAL rollout from the planned state is FREE, not only
-    # at the escape point at about zero velocity (the thesis's guard)
+    # at the escape point at about zero velocity (the thesis's guard); checked at every
+    # frame, from the queued ESCAPE patch a replan lead ahead
     exit_when_goal_free: bool = True
     # no admissible patch for backout_after_s with the vehicle at rest (a pocket the
     # forward camera cannot see out of): retrace up to backout_m of the path already
@@ -262,6 +263,10 @@ class EscapeConfig(_Model):
     # (degrees, the goal line's side first), and search from each view before
     # backing out (0: no scan, the thesis)
     yaw_scan_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 75.0
+    # an admissible patch from rest that leaves more than this off the heading
+    # (degrees; 0: never) is faced first, by a turn in place: its first samples are
+    # flown blind, in the near field, and beside the lens may lie what no frame showed
+    face_from_rest_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 15.0
     # the GOAL law's aim (the goal, or the route's aim) climbs or descends no steeper
     # than this (degrees) from a rollout start inside the camera's near field (at
     # rest, or creeping: the start is the vehicle or just ahead of it). Just past the
@@ -285,6 +290,7 @@ class EscapeConfig(_Model):
             backout_m=0.0,
             yaw_follow_speed_m_s=0.0,
             yaw_scan_deg=0.0,
+            face_from_rest_deg=0.0,
             near_climb_deg=0.0,
         )
 

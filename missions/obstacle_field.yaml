@@ -15,11 +15,15 @@
 # the goal plane round a map of every return seen near the cruise altitude, until it
 # is 3 m closer to the goal (planner.route). From rest the GOAL law's aim climbs no
 # steeper than 3 deg (escape.near_climb_deg), so that the rollout stays in the
-# camera's vertical view. The goal is reached on or past the plane, at rest.
+# camera's vertical view; a way on from rest that leaves more than 15 deg off the
+# heading is faced first, by a turn in place (escape.face_from_rest_deg). ESCAPE is
+# left at any frame at which the way to the goal is checked free. The goal is
+# reached on or past the plane, at rest.
 # To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
 #                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0,
-#                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0, near_climb_deg: 0.0},
+#                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0, face_from_rest_deg: 0.0,
+#                      near_climb_deg: 0.0},
 #            point_memory: {enabled: false}, route: {enabled: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml

@@ -139,6 +139,8 @@ _TRAIL_LOOP_M = 1.5 * _TRAIL_STEP_M
 # how long a scan holds its end heading before the next plan, seconds
 _SCAN_SKIP_RAD = math.radians(10.0)
 _SCAN_SETTLE_S = 0.3
+# a rollout's direction from rest: toward its first sample this far away, metres
+_FACE_M = 0.3
 # a yaw scan starts only below this fraction of stop_speed_m_s; a vehicle at rest
 # that has not settled that far is waited for (instead of backing out) until this
 # many backout_after_s have passed without an admissible patch
@@ -163,6 +165,22 @@ class BackedOut(Event):
     mode: Mode
     p_to_W: NDArray[np.float64]
     length_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class FaceTurn(Event):
+    """An admissible patch from rest would leave sideways, blind: the planner first turns to face it.
+
+    Attributes
+    ----------
+    mode : Mode
+    yaw_from_rad, yaw_to_rad : float
+        Heading before and after the turn, radians in F_W.
+    """
+
+    mode: Mode
+    yaw_from_rad: float
+    yaw_to_rad: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -285,6 +303,7 @@ class HybridState:
     route_s: float = -math.inf
     best_route_m: float = math.inf
     route_until_m: float | None = None
+    queued: Trajectory | None = None
 
 
 class HybridPlanner:
@@ -456,6 +475,10 @@ class HybridPlanner:
             yaw0 = float(queue_end.yaw_rad)
             if t0 - now > self.cfg.replan_lead_s:
                 state = replace(state, last_ok_s=now)
+                if state.mode is Mode.ESCAPE and self.cfg.escape.exit_when_goal_free and frame is not None:
+                    early = self._exit_early(state, now, frame, queue_end, p_veh, float(vehicle_state.yaw_rad), events)
+                    if early is not None:
+                        return early
                 return self._stuck_check(state, now, None, events)
             from_vehicle = False
         if from_vehicle:
@@ -552,14 +575,108 @@ class HybridPlanner:
                 return self._discarded(state, now, t0, events, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
             rollout = escape_rollout
 
+        if free:
+            faced = self._face(state, now, t0, p0, v0, v_veh, yaw0, rollout, verdicts[free[0]].blind, events)
+            if faced is not None:
+                return faced
+        return self._accept(state, now, rollout, yaw0, events)
+
+    def _face(
+        self,
+        state: HybridState,
+        now: float,
+        t0_s: float,
+        p0_W: NDArray[np.float64],
+        v0_W: NDArray[np.float64],
+        v_veh_W: NDArray[np.float64],
+        yaw0_rad: float,
+        rollout: Rollout,
+        blind: int,
+        events: list[Event],
+    ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]] | None:
+        """A turn in place to face the admissible ``rollout`` from rest, or None to fly it.
+
+        From rest the rollout's first samples lie in the camera's near field, where
+        nothing is seen: they are flown blind (:func:`check_rollouts`) while they stay
+        within half a shield of the start. Beside and close in front of the lens lies
+        space no frame may ever have shown (an obstacle the vehicle came along with the
+        camera facing away), and a rollout that leaves the start sideways sweeps the
+        body into it. When its direction (to the first sample ``_FACE_M`` away) is more
+        than ``escape.face_from_rest_deg`` off the heading, the vehicle first turns to
+        face it; the next step checks the way on from that view.
+        """
+        limit = self.cfg.escape.face_from_rest_deg
+        if limit <= 0.0 or not self.yawing or blind <= 1 or not self._at_rest(v0_W, v_veh_W):
+            return None
+        d = rollout.p_W[:, :2] - p0_W[:2]
+        far = np.flatnonzero(np.einsum("ij,ij->i", d, d) >= _FACE_M**2)
+        if not far.size:
+            return None
+        target = math.atan2(float(d[far[0], 1]), float(d[far[0], 0]))
+        if abs(math.atan2(math.sin(target - yaw0_rad), math.cos(target - yaw0_rad))) <= math.radians(limit):
+            return None
+        patch = turn_in_place(p0_W, t0_s, self.cfg.t_s_s, yaw0_rad, target, self.yaw_rate_rad_s, _SCAN_SETTLE_S)
+        events.append(FaceTurn(now, state.mode, yaw0_rad, float(patch.yaw_rad[-1])))
+        state = replace(state, last_ok_s=now, tail=None, stop=None, queued=None)
+        return self._stuck_check(state, now, patch, events)
+
+    def _accept(
+        self, state: HybridState, now: float, rollout: Rollout, yaw0_rad: float, events: list[Event]
+    ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
+        """Queue the kept part of the admissible ``rollout`` (its checked tail held for a stop)."""
         keep = self._keep(state, rollout)
-        yaw = self._yaw(rollout, yaw0)
+        yaw = self._yaw(rollout, yaw0_rad)
         patch = rollout.patch(keep, yaw)
         tail = None
         if keep == self.engine.n_h:
             tail = rollout.patch(len(rollout) - 1, yaw, start=keep)
-        state = replace(state, last_ok_s=now, tail=tail, stop=None, trail_W=_extend_trail(state.trail_W, patch.p_W))
+        state = replace(
+            state, last_ok_s=now, tail=tail, stop=None, queued=patch, trail_W=_extend_trail(state.trail_W, patch.p_W)
+        )
         return self._stuck_check(state, now, patch, events)
+
+    def _exit_early(
+        self,
+        state: HybridState,
+        now: float,
+        frame: DepthFrame,
+        queue_end: TrajectorySample,
+        p_veh_W: NDArray[np.float64],
+        yaw_veh_rad: float,
+        events: list[Event],
+    ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]] | None:
+        """G(ESCAPE -> GOAL), path form, at a frame while the queue still reaches beyond the replan lead.
+
+        The patches are T_h long and planned where the queue runs out, so the guard
+        would be looked at about once a T_h: an ESCAPE patch that slows into its
+        escape point is flown to its end even when the way to the goal opened early
+        in it. Here the GOAL rollout from the queued ESCAPE patch's sample
+        ``replan_lead_s`` ahead is checked against the frame; when it is FREE, the
+        switch fires there and the GOAL patch replaces the rest of the queue (a push
+        earlier than the queued end is a re-plan). None when it is not FREE, or the
+        queue ends in something else than that patch.
+        """
+        q = state.queued
+        if q is None or not (
+            abs(float(queue_end.t_s) - float(q.t_s[-1])) < 0.5 * self.cfg.t_s_s
+            and np.allclose(queue_end.p_W, q.p_W[-1], atol=1e-6)
+        ):
+            return None
+        i = int(np.searchsorted(q.t_s, now + self.cfg.replan_lead_s))
+        if i >= len(q) - 1:
+            return None
+        s = q.sample(i)
+        yaw0 = s.yaw_rad if self.yawing and math.isfinite(s.yaw_rad) else self.yaw_rad
+        aim = self._near_climb(self._aim(state), s.p_W, p_veh_W, yaw_veh_rad)
+        rollout = self.engine.rollout(LawMode.GOAL, s.t_s, s.p_W, s.v_W, aim, a0_W=s.a_W)
+        if check_rollouts(self.checker, frame, [rollout], state.seen)[0].state is not CollisionState.FREE:
+            return None
+        x0 = np.empty(6)
+        x0[0::2] = s.p_W
+        x0[1::2] = s.v_W
+        events.append(self._switch(now, state, Mode.GOAL, x0, aim))
+        state = replace(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+        return self._accept(state, now, rollout, yaw0, events)
 
     # ------------------------------------------------------------------ helpers
 
@@ -671,7 +788,7 @@ class HybridPlanner:
         events.append(YawScan(now, state.mode, yaw0_rad, float(patch.yaw_rad[-1])))
         # the turn is the way on: the progress clock restarts at its end (at most three
         # headings per place, reset by progress or a back-out)
-        state = replace(state, last_ok_s=now, tail=None, stop=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
+        state = replace(state, last_ok_s=now, tail=None, stop=None, queued=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
         return state, patch
 
     def _next_scan(
@@ -789,7 +906,7 @@ class HybridPlanner:
             lim = self.cfg.limits
             stop = stop_along(tail, lim.a_max_m_s2, lim.j_max_m_s3, latest=out_of_view)
             events.append(TailQueued(now, state.mode, len(stop)))
-            return self._stuck_check(replace(state, last_ok_s=now, stop=stop), now, stop, events)
+            return self._stuck_check(replace(state, last_ok_s=now, stop=stop, queued=None), now, stop, events)
         ecfg = self.cfg.escape
         resting = (
             p0_W is not None
@@ -901,6 +1018,7 @@ class HybridPlanner:
             tail=None,
             stop=None,
             backouts=state.backouts + 1,
+            queued=None,
             scans=0,
             best_distance_m=float(np.linalg.norm(state.goal.p_W - path[-1])),
             last_progress_s=float(patch.t_s[-1]),

@@ -18,7 +18,7 @@ from app.config import (
 )
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionState
-from app.planning.hybrid import BackedOut, HybridPlanner, RoutePlanned, YawScan
+from app.planning.hybrid import BackedOut, FaceTurn, HybridPlanner, RoutePlanned, YawScan
 from app.planning.lqr import LawMode
 from app.planning.patches import check_rollout
 from app.planning.protocol import (
@@ -594,3 +594,80 @@ def test_when_the_route_engages_the_next_look_is_toward_its_aim() -> None:
     d = st.route.aim_W - np.array([0.0, 0.0, 1.5])
     assert d[1] > 1.0  # round the box's end: well off the goal heading (0)
     assert scans[0].yaw_to_rad == pytest.approx(np.arctan2(d[1], d[0]), abs=1e-6)
+
+
+@pytest.mark.parametrize("case", ["free", "blocked", "thesis", "other queue"])
+def test_escape_is_left_mid_patch_when_the_goal_rollout_from_the_queue_is_free(case: str) -> None:
+    # G(ESCAPE -> GOAL) is checked at every frame: from the queued ESCAPE patch's
+    # sample a replan lead ahead, whose rest the GOAL patch then replaces (no point
+    # memory: the box is gone from the second frame, as if it had been a glimpse)
+    cfg = (THESIS if case == "thesis" else CFG).model_copy(update={"point_memory": PointMemoryConfig(enabled=False)})
+    pl = _planner(cfg)
+    p, v = np.array([0.5, 0.0, 1.5]), np.array([1.0, 0.0, 0.0])
+    box = [((2.6, 0.0, 1.5), (0.5, 1.0, 4.0))]
+    st, patch, _ = pl.step(pl.initial_state(_vs(1.9, p), GOAL), _vs(2.0, p), _render(p, boxes=box), _qe(2.0, p, v))
+    assert st.mode is Mode.ESCAPE and patch is not None
+    now = 2.1
+    assert patch.t_s[-1] - now > cfg.replan_lead_s  # the queue reaches beyond the lead
+    end = patch.end()
+    if case == "other queue":
+        end = replace(end, p_W=end.p_W + 0.1)
+    frame = _render(p + 0.1 * v, boxes=box if case == "blocked" else ())
+    st2, early, events = pl.step(st, _vs(now, p + 0.1 * v, v), frame, end)
+    if case != "free":
+        assert early is None and events == () and st2.mode is Mode.ESCAPE
+        return
+    assert st2.mode is Mode.GOAL and early is not None
+    sw = [e for e in events if isinstance(e, ModeSwitch)]
+    assert len(sw) == 1 and (sw[0].source, sw[0].target) == (Mode.ESCAPE, Mode.GOAL)
+    i = int(np.searchsorted(patch.t_s, now + cfg.replan_lead_s))
+    s = patch.sample(i)
+    np.testing.assert_allclose(sw[0].x_s[0::2], s.p_W)
+    r = pl.engine.rollout(LawMode.GOAL, s.t_s, s.p_W, s.v_W, GOAL.p_W, a0_W=s.a_W)
+    np.testing.assert_allclose(early.p_W, r.p_W[1 : len(early) + 1])
+    # pushed, it replaces the queued escape from that sample on
+    assert patch.t_s[i] < early.t_s[0] < patch.t_s[-1]
+
+
+@pytest.mark.parametrize(
+    "goal_y, face_deg, v, faces",
+    [
+        (4.5, 15.0, 0.0, True),  # about 20 deg off the heading, from rest
+        (4.5, 25.0, 0.0, False),  # within the limit
+        (4.5, 0.0, 0.0, False),  # off (the thesis preset)
+        (1.0, 15.0, 0.0, False),  # nearly straight ahead
+        (4.5, 15.0, 0.8, False),  # moving: the rollout starts ahead, in view
+    ],
+)
+def test_from_rest_a_way_on_that_leaves_sideways_is_faced_first(
+    goal_y: float, face_deg: float, v: float, faces: bool
+) -> None:
+    cfg = YAWING.model_copy(update={"escape": YAWING.escape.model_copy(update={"face_from_rest_deg": face_deg})})
+    pl = _planner(cfg)
+    goal = Goal(12.0, goal_y, 1.5)
+    st = pl.initial_state(_vs(0.0), goal)
+    p = np.array([0.0, 0.0, 1.5])
+    vel = np.array([v, 0.0, 0.0])
+    st2, patch, events = pl.step(st, _vs(1.0, p, vel), _render(p), _qe(1.0, p, vel))
+    assert patch is not None and st2.mode is Mode.GOAL
+    turns = [e for e in events if isinstance(e, FaceTurn)]
+    assert bool(turns) is faces
+    if faces:
+        # a turn in place to the direction the GOAL rollout leaves in
+        r = pl.engine.rollout(LawMode.GOAL, 1.0, p, vel, goal.p_W, a0_W=np.zeros(3))
+        d = r.p_W[:, :2] - p[:2]
+        first = d[np.flatnonzero(np.hypot(d[:, 0], d[:, 1]) >= 0.3)[0]]
+        assert turns[0].yaw_to_rad == pytest.approx(np.arctan2(first[1], first[0]))
+        assert turns[0].yaw_to_rad > np.radians(15.0)
+        np.testing.assert_allclose(patch.p_W, np.tile(p, (len(patch), 1)))
+        assert not patch.v_W.any() and patch.yaw_rad[-1] == pytest.approx(turns[0].yaw_to_rad)
+        # from the view it turned to, the way on is flown
+        yaw = float(patch.yaw_rad[-1])
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        frame = DepthFrame(_render(p).depth_m, 0.0, R, p, CAMERA)  # empty: the same from any heading
+        end = TrajectorySample(float(patch.t_s[-1]), p, np.zeros(3), np.zeros(3), yaw)
+        vs = VehicleState(stamp_s=float(patch.t_s[-1]), p_W=p, v_W=np.zeros(3), R_WB=R)
+        _, flown, events2 = pl.step(st2, vs, frame, end)
+        assert flown is not None and flown.v_W.any() and not any(isinstance(e, FaceTurn) for e in events2)
+    else:
+        assert patch.v_W.any()
