@@ -42,7 +42,7 @@ from app.missions.base import (
 )
 from app.perception.camera import CameraModel
 from app.planning import Goal, make_planner
-from app.planning.hybrid import BackedOut, FaceTurn, RoutePlanned, YawScan
+from app.planning.hybrid import BackedOut, RoutePlanned, TurnInPlace, YawScan
 from app.planning.loop import LoopModel, feedforward
 from app.planning.protocol import CollisionPredicted, GoalReached, ModeSwitch, Outcome as PlannerOutcome, PatchDiscarded, Stuck
 from app.planning.trajectory import Trajectory, TrajectorySample
@@ -148,10 +148,9 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
             elif isinstance(ev, Stuck):
                 st = replace(st, stuck_reason=ev.reason.value)
                 cmds.append(Event("stuck", {"reason": ev.reason.value, "since_s": ev.since_s}))
-            elif isinstance(ev, YawScan):
-                cmds.append(Event("yaw_scan", {"mode": ev.mode.value, "yaw_from_rad": ev.yaw_from_rad, "yaw_to_rad": ev.yaw_to_rad}))
-            elif isinstance(ev, FaceTurn):
-                cmds.append(Event("face_turn", {"mode": ev.mode.value, "yaw_from_rad": ev.yaw_from_rad, "yaw_to_rad": ev.yaw_to_rad}))
+            elif isinstance(ev, TurnInPlace):
+                kind = "yaw_scan" if isinstance(ev, YawScan) else "face_turn"
+                cmds.append(Event(kind, {"mode": ev.mode.value, "yaw_from_rad": ev.yaw_from_rad, "yaw_to_rad": ev.yaw_to_rad}))
             elif isinstance(ev, BackedOut):
                 cmds.append(Event("backout", {"mode": ev.mode.value, "p_to_W": ev.p_to_W, "length_m": ev.length_m}))
             elif isinstance(ev, RoutePlanned):

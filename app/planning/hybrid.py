@@ -126,7 +126,7 @@ from app.planning.stability import lyapunov_matrix, lyapunov_value
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.state import VehicleState
 
-__all__ = ["BackedOut", "HybridState", "HybridPlanner", "Mode", "Outcome", "RoutePlanned", "YawScan"]
+__all__ = ["BackedOut", "FaceTurn", "HybridState", "HybridPlanner", "Mode", "Outcome", "RoutePlanned", "TurnInPlace", "YawScan"]
 
 _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
 # spacing of the remembered flown path (the trail a back-out retraces), metres, and
@@ -168,8 +168,8 @@ class BackedOut(Event):
 
 
 @dataclass(frozen=True, eq=False)
-class FaceTurn(Event):
-    """An admissible patch from rest would leave sideways, blind: the planner first turns to face it.
+class TurnInPlace(Event):
+    """The planner turns in place (:class:`YawScan`, :class:`FaceTurn`).
 
     Attributes
     ----------
@@ -184,19 +184,13 @@ class FaceTurn(Event):
 
 
 @dataclass(frozen=True, eq=False)
-class YawScan(Event):
-    """No admissible patch at rest: the planner turns in place to look elsewhere.
+class FaceTurn(TurnInPlace):
+    """An admissible patch from rest would leave sideways, blind: the planner first turns to face it."""
 
-    Attributes
-    ----------
-    mode : Mode
-    yaw_from_rad, yaw_to_rad : float
-        Heading before and after the turn, radians in F_W.
-    """
 
-    mode: Mode
-    yaw_from_rad: float
-    yaw_to_rad: float
+@dataclass(frozen=True, eq=False)
+class YawScan(TurnInPlace):
+    """No admissible patch at rest: the planner turns in place to look elsewhere."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -279,6 +273,10 @@ class HybridState:
     route_until_m : float or None
         The route is followed while the vehicle is farther than this from the goal
         aim point, metres; None: the GOAL law aims at the goal.
+    queued : Trajectory or None
+        The last checked patch queued (None after a stop, turn or back-out): while
+        it is the queued end, the ESCAPE -> GOAL guard is checked from its samples
+        at every frame (:meth:`HybridPlanner._exit_early`).
     """
 
     mode: Mode
@@ -447,11 +445,7 @@ class HybridPlanner:
         # empty or already behind us; while a checked stop is flown, its sample a
         # replan lead ahead, and near its end the vehicle, with the stop's deceleration
         stop = state.stop
-        if stop is not None and not (
-            queue_end is not None
-            and abs(float(queue_end.t_s) - float(stop.t_s[-1])) < 0.5 * self.cfg.t_s_s
-            and np.allclose(queue_end.p_W, stop.p_W[-1], atol=1e-6)
-        ):
+        if stop is not None and not self._ends_queue(stop, queue_end):
             stop = None  # something else was queued after it
             state = replace(state, stop=None)
         from_vehicle = True
@@ -489,9 +483,7 @@ class HybridPlanner:
             yaw0 = float(vehicle_state.yaw_rad)
         if not self.yawing or not math.isfinite(yaw0):
             yaw0 = self.yaw_rad
-        x0 = np.empty(6)
-        x0[0::2] = p0
-        x0[1::2] = v0
+        x0 = _state_vector(p0, v0)
 
         # what the frame shows: the point memory, the seen map and the route over it
         if frame is not None:
@@ -657,10 +649,7 @@ class HybridPlanner:
         queue ends in something else than that patch.
         """
         q = state.queued
-        if q is None or not (
-            abs(float(queue_end.t_s) - float(q.t_s[-1])) < 0.5 * self.cfg.t_s_s
-            and np.allclose(queue_end.p_W, q.p_W[-1], atol=1e-6)
-        ):
+        if q is None or not self._ends_queue(q, queue_end):
             return None
         i = int(np.searchsorted(q.t_s, now + self.cfg.replan_lead_s))
         if i >= len(q) - 1:
@@ -671,10 +660,7 @@ class HybridPlanner:
         rollout = self.engine.rollout(LawMode.GOAL, s.t_s, s.p_W, s.v_W, aim, a0_W=s.a_W)
         if check_rollouts(self.checker, frame, [rollout], state.seen)[0].state is not CollisionState.FREE:
             return None
-        x0 = np.empty(6)
-        x0[0::2] = s.p_W
-        x0[1::2] = s.v_W
-        events.append(self._switch(now, state, Mode.GOAL, x0, aim))
+        events.append(self._switch(now, state, Mode.GOAL, _state_vector(s.p_W, s.v_W), aim))
         state = replace(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
         return self._accept(state, now, rollout, yaw0, events)
 
@@ -756,6 +742,14 @@ class HybridPlanner:
         elif route.length_m > state.best_route_m:
             state = replace(state, best_route_m=route.length_m)
         return state, (RoutePlanned(now, route.aim_W.copy(), route.length_m, route.direct) if moved else None)
+
+    def _ends_queue(self, traj: Trajectory, queue_end: TrajectorySample | None) -> bool:
+        """Whether ``queue_end`` is ``traj``'s last sample (nothing was queued after it)."""
+        return (
+            queue_end is not None
+            and abs(float(queue_end.t_s) - float(traj.t_s[-1])) < 0.5 * self.cfg.t_s_s
+            and bool(np.allclose(queue_end.p_W, traj.p_W[-1], atol=1e-6))
+        )
 
     def _at_rest(self, v0_W: NDArray[np.float64], v_veh_W: NDArray[np.float64]) -> bool:
         lim = self.cfg.stop_speed_m_s
@@ -1033,6 +1027,14 @@ class HybridPlanner:
             return state, patch, tuple(events)
         events.append(Stuck(now, found[0], found[1]))
         return replace(state, outcome=Outcome.STUCK), None, tuple(events)
+
+
+def _state_vector(p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The double integrator's state x = (p_x, v_x, p_y, v_y, p_z, v_z)."""
+    x = np.empty(6)
+    x[0::2] = p_W
+    x[1::2] = v_W
+    return x
 
 
 def _extend_trail(trail_W: NDArray[np.float64], p_W: NDArray[np.float64]) -> NDArray[np.float64]:
