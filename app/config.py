@@ -136,6 +136,13 @@ class ShieldConfig(_Model):
     A square in the y-z plane of F_W at x = q_x + psi_x_m, half sizes psi_y_m (y)
     and psi_z_m (z): the vehicle plus a margin. With ``facing: heading`` the same
     square in F_W turned by the capture yaw (:class:`ShieldFacing`).
+
+    ``cover_radius_m`` > 0 widens the square of each point, side by side, just enough
+    that the camera's view through it contains the sphere of that radius around the
+    point (the body): a point far off the optical axis is seen obliquely, and the
+    thesis's square alone leaves the outer side of the body outside the rays it
+    checks. With the default sizes, beyond about 0.6 m ahead of the camera the square
+    already contains it and nothing changes; 0 is the thesis's square.
     """
 
     psi_x_m: PosFloat = 0.25
@@ -146,6 +153,18 @@ class ShieldConfig(_Model):
     # at the lens. 0 treats every hole as an obstacle.
     hole_fill_px: Annotated[int, Field(ge=0, le=16)] = 2
     facing: ShieldFacing = ShieldFacing.WORLD_X
+    # the body sphere the widened shield must show whole (app.perception.collision); it
+    # must lie before the shield plane, so at most psi_x_m
+    cover_radius_m: NonNegFloat = 0.17
+
+    @model_validator(mode="after")
+    def _cover(self) -> "ShieldConfig":
+        if self.cover_radius_m > self.psi_x_m:
+            raise ValueError(
+                f"cover_radius_m: {self.cover_radius_m} m must be at most psi_x_m ({self.psi_x_m} m), "
+                "so that the covered sphere lies before the shield plane"
+            )
+        return self
 
 
 class VehicleConfig(_Model):

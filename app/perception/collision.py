@@ -11,6 +11,25 @@ normal ``n = R_WS e_x``, at ``q + psi_x n``, half sizes along ``R_WS e_y`` and z
 (:meth:`CameraModel.world_to_camera`) and projected with eq. 3.1; its image is a convex
 quadrilateral for any pose that keeps it in front of the camera.
 
+The widened shield
+------------------
+The square checks the rays from the camera through it, up to its plane. For a point
+straight ahead those rays enclose the body around the point, but for a point far off
+the optical axis, seen obliquely, they pass on the inner side of it: the outer side of
+the body is in rays the square never checks, and an obstacle there passes. With
+``ShieldConfig.cover_radius_m`` = r > 0 each point's square is widened, side by side,
+to a rectangle ``y in [y_lo, y_hi], z in [z_lo, z_hi]`` about the point in F_S, just
+enough that the camera's view through it (the pyramid from the camera to it) contains
+the sphere of radius r about the point (:func:`shield_extents`). Each face of that
+pyramid contains one axis of the shield, so it is a tangent condition in a plane: in
+the plane of F_S's x and y, with the point at depth h and offset l from the camera,
+``y_hi = max(psi_y, (h + psi_x) tan(atan2(l, h) + asin(r / d)) - l)`` (d the distance)
+and likewise below and along z. When no finite shield shows the sphere whole (it
+reaches the camera's plane) the point is OUT_OF_VIEW. Ahead of the camera beyond about
+0.6 m (the default sizes) the square already contains the sphere and nothing changes;
+r = 0 is the thesis's square. Everything below speaks of "the square" for that
+rectangle.
+
 Definition (the one the dense reference in :mod:`app.perception.reference` reads
 literally, and the one this module computes exactly):
 
@@ -87,8 +106,10 @@ from app.perception.kernels import (
     P_PSI,
     P_R_SW,
     P_R_WC,
+    P_COVER,
     P_SIGN,
     check_kernel,
+    cover_extent,
     reach_tables_kernel,
 )
 
@@ -100,6 +121,7 @@ __all__ = [
     "first_collision",
     "near_field_depth_m",
     "shield_corners_W",
+    "shield_extents",
     "shield_rotation_WS",
     "shield_view_state",
 ]
@@ -215,8 +237,46 @@ def shield_rotation_WS(shield: ShieldConfig, R_WB: ArrayLike) -> NDArray[np.floa
     raise PerceptionError(f"unknown shield facing {shield.facing!r}")
 
 
+def shield_extents(
+    q_W: NDArray[np.float64], shield: ShieldConfig, R_WS: NDArray[np.float64], p_WC_W: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Side extents of s(q) about q, along the shield frame's y and z axes.
+
+    ``(-psi_y, psi_y, -psi_z, psi_z)`` for the thesis's square; with
+    ``shield.cover_radius_m`` > 0, widened per point until the view from the camera
+    at ``p_WC_W`` through the shield contains the sphere of that radius about q
+    (:func:`app.perception.kernels.cover_extent`), NaN where no shield can.
+
+    Parameters
+    ----------
+    q_W : (N, 3) float
+        Query points in F_W, metres.
+    R_WS : (3, 3) float
+        Shield frame (:func:`shield_rotation_WS`).
+    p_WC_W : (3,) float
+        Camera origin in F_W at capture, metres.
+
+    Returns
+    -------
+    (N, 4) float
+        ``y_lo, y_hi, z_lo, z_hi`` in metres.
+    """
+    q = np.asarray(q_W, dtype=float).reshape(-1, 3)
+    out = np.tile([-shield.psi_y_m, shield.psi_y_m, -shield.psi_z_m, shield.psi_z_m], (q.shape[0], 1))
+    r = shield.cover_radius_m
+    if r > 0.0:
+        rel_S = (q - np.asarray(p_WC_W, dtype=float)) @ np.asarray(R_WS, dtype=float)
+        for i, (h, ly, lz) in enumerate(rel_S.tolist()):
+            out[i, :2] = cover_extent(h, ly, shield.psi_x_m, shield.psi_y_m, r)
+            out[i, 2:] = cover_extent(h, lz, shield.psi_x_m, shield.psi_z_m, r)
+    return out
+
+
 def shield_corners_W(
-    q_W: NDArray[np.float64], shield: ShieldConfig, R_WS: NDArray[np.float64] | None = None
+    q_W: NDArray[np.float64],
+    shield: ShieldConfig,
+    R_WS: NDArray[np.float64] | None = None,
+    p_WC_W: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """The four corners of s(q) in F_W, in order around the square.
 
@@ -226,24 +286,27 @@ def shield_corners_W(
         Query points in F_W, metres.
     R_WS : (3, 3) float, optional
         Shield frame (:func:`shield_rotation_WS`); identity (the thesis) by default.
+    p_WC_W : (3,) float, optional
+        Camera origin at capture, which a widened shield (``cover_radius_m`` > 0)
+        needs (:func:`shield_extents`); without it the thesis's square.
 
     Returns
     -------
     (N, 4, 3) float
         Corners (left-top, right-top, right-bottom, left-bottom as seen from behind),
-        metres in F_W.
+        metres in F_W; NaN where a widened shield cannot show the body whole.
     """
     q = np.asarray(q_W, dtype=float)
     R = np.eye(3) if R_WS is None else np.asarray(R_WS, dtype=float)
-    offs = np.array(
-        [
-            [shield.psi_x_m, shield.psi_y_m, shield.psi_z_m],
-            [shield.psi_x_m, -shield.psi_y_m, shield.psi_z_m],
-            [shield.psi_x_m, -shield.psi_y_m, -shield.psi_z_m],
-            [shield.psi_x_m, shield.psi_y_m, -shield.psi_z_m],
-        ]
-    )
-    return q[:, None, :] + (offs @ R.T)[None, :, :]
+    if p_WC_W is None:
+        shield = shield.model_copy(update={"cover_radius_m": 0.0})
+        p_WC_W = np.zeros(3)
+    e = shield_extents(q, shield, R, p_WC_W)  # (N, 4): y_lo, y_hi, z_lo, z_hi
+    offs_S = np.empty((q.shape[0], 4, 3))
+    offs_S[..., 0] = shield.psi_x_m
+    offs_S[:, :, 1] = e[:, [1, 0, 0, 1]]
+    offs_S[:, :, 2] = e[:, [3, 3, 2, 2]]
+    return q[:, None, :] + offs_S @ R.T
 
 
 def shield_view_state(
@@ -292,7 +355,8 @@ def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[
     For a shield straight ahead of the body (its centre on the body's y and z), the
     camera sees it whole only beyond ``(psi + |camera offset|) / tan(half fov - tilt)``
     along each image axis, where the tilt is the angle between the optical axis and
-    F_W's x axis (pitch for the vertical, yaw for the horizontal) at capture. Nearer,
+    F_W's x axis (pitch for the vertical, yaw for the horizontal) at capture; a widened
+    shield (``cover_radius_m``) only where the body sphere lies inside the view. Nearer,
     every such shield is OUT_OF_VIEW whatever the scene, so the first samples of a
     rollout that starts at the vehicle (hover, take-off) always are.
 
@@ -308,25 +372,39 @@ def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[
     float
         Depth along the optical axis, metres.
     """
+    # tilt against the shield's normal (F_S, :func:`shield_rotation_WS`); a camera
+    # tilted by more than its half field of view sees no shield straight ahead at any
+    # depth: a sliver is kept so the bound stays finite
+    ang_h, ang_v = _view_edges(camera, shield, R_WB)
+    off = camera.p_BC_B
+    near = max(
+        (shield.psi_y_m + abs(off[1])) / math.tan(ang_h),
+        (shield.psi_z_m + abs(off[2])) / math.tan(ang_v),
+        camera.min_range_m,
+    )
+    r = shield.cover_radius_m
+    if r > 0.0:
+        # a widened shield shows the body sphere whole once the sphere is inside the
+        # view's edge at angle a: its centre, |offset| aside, at depth h with
+        # h sin a - |offset| cos a >= r; the shield plane lies psi_x beyond
+        for a, o in ((ang_h, abs(off[1])), (ang_v, abs(off[2]))):
+            near = max(near, shield.psi_x_m + (r + o * math.cos(a)) / math.sin(a))
+    return float(near)
+
+
+def _view_edges(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> tuple[float, float]:
+    """Angles (horizontal, vertical) of the view's nearer edges from the shield's normal.
+
+    The half fields of view less the optical axis' azimuth and elevation against the
+    shield frame's x axis at capture (kept above a sliver, so bounds stay finite).
+    """
     R_WC, _ = camera.camera_pose_W(R_WB, np.zeros(3))
-    # tilt against the shield's normal (F_S, :func:`shield_rotation_WS`)
     axis_W = shield_rotation_WS(shield, R_WB).T @ R_WC[:, 2]
     elevation = abs(math.asin(max(-1.0, min(1.0, float(axis_W[2])))))
     azimuth = abs(math.atan2(float(axis_W[1]), float(axis_W[0])))
     half_h = math.atan((camera.width_px / 2.0) / camera.fx_px)
     half_v = math.atan((camera.height_px / 2.0) / camera.fy_px)
-    # a camera tilted by more than its half field of view sees no shield straight
-    # ahead at any depth; keep a sliver so the bound stays finite
-    tan_h = math.tan(max(half_h - azimuth, 0.05))
-    tan_v = math.tan(max(half_v - elevation, 0.05))
-    off = camera.p_BC_B
-    return float(
-        max(
-            (shield.psi_y_m + abs(off[1])) / tan_h,
-            (shield.psi_z_m + abs(off[2])) / tan_v,
-            camera.min_range_m,
-        )
-    )
+    return max(half_h - azimuth, 0.05), max(half_v - elevation, 0.05)
 
 
 @dataclass(frozen=True, eq=False)
@@ -362,6 +440,11 @@ class PreparedFrame:
         Its inverse, :func:`shield_rotation_WS` of the capture attitude.
     near_field_m : float
         :func:`near_field_depth_m` at the capture attitude.
+    near_square_m : float
+        The same for the thesis's square (``cover_radius_m`` = 0).
+    view_edges_rad : (float, float)
+        Angles of the view's nearer edges from the shield's normal, horizontal and
+        vertical (the half fields of view less the axis' azimuth and elevation).
     A_CW : (3, 3) float
         Shield-frame-to-camera rotation, ``p_C = A_CW @ p_S + b_C``.
     b_C : (3,) float
@@ -390,6 +473,8 @@ class PreparedFrame:
     R_SW: NDArray[np.float64]
     R_WS: NDArray[np.float64]
     near_field_m: float
+    near_square_m: float
+    view_edges_rad: tuple[float, float]
     A_CW: NDArray[np.float64]
     b_C: NDArray[np.float64]
     R_WC: NDArray[np.float64]
@@ -509,6 +594,7 @@ class CollisionChecker:
         params[P_SIGN] = sign
         params[P_PSI : P_PSI + 3] = (sh.psi_x_m, sh.psi_y_m, sh.psi_z_m)
         params[P_CAM : P_CAM + 8] = self._cam_params
+        params[P_COVER] = sh.cover_radius_m
         prepared = PreparedFrame(
             frame=frame,
             depth_eff_m=d_eff,
@@ -517,6 +603,8 @@ class CollisionChecker:
             R_SW=R_SW,
             R_WS=R_WS,
             near_field_m=near_field_depth_m(cam, self.shield, frame.R_WB),
+            near_square_m=near_field_depth_m(cam, self.shield.model_copy(update={"cover_radius_m": 0.0}), frame.R_WB),
+            view_edges_rad=_view_edges(cam, self.shield, frame.R_WB),
             A_CW=A_CW,
             b_C=b_C,
             R_WC=R_WC,
@@ -537,6 +625,42 @@ class CollisionChecker:
         if q.shape != (3,):
             raise PerceptionError(f"q_W must be a 3-vector, got shape {q.shape}")
         return CollisionState(int(self.check(frame, q[None, :])[0]))
+
+    def near_field(self, frame: DepthFrame, q_W: ArrayLike) -> NDArray[np.bool_]:
+        """Which points lie in the camera's near field of ``frame``, where no shield is seen whole.
+
+        A point is near when its square's plane is nearer than the near field of the
+        thesis's square (:func:`near_field_depth_m` with ``cover_radius_m`` = 0), or,
+        for a widened shield, when its body sphere is too near the camera for its
+        offset to lie inside the view: at depth h and offset o from the camera along
+        an axis of the shield frame, ``h sin a - |o| cos a < r`` for the view's edge
+        angle a on that axis. Straight ahead the second is :func:`near_field_depth_m`;
+        off the axis it reaches farther, as the sphere meets the view's edge sooner.
+
+        Parameters
+        ----------
+        frame : DepthFrame
+        q_W : (N, 3) float
+            Points in F_W, metres.
+
+        Returns
+        -------
+        (N,) bool
+        """
+        q = np.asarray(q_W, dtype=float).reshape(-1, 3)
+        pf = self.prepare(frame)
+        sh = self.shield
+        rel = q @ pf.R_WS - pf.p_WC_W  # in F_S, from the camera
+        # optical depth of the square's plane, q + psi_x along the shield's normal
+        z = (rel + sh.psi_x_m * np.array([1.0, 0.0, 0.0])) @ pf.R_WC[:, 2]
+        near = z < pf.near_square_m
+        r = sh.cover_radius_m
+        if r > 0.0:
+            a_h, a_v = pf.view_edges_rad
+            h = rel[:, 0]
+            near |= h * math.sin(a_h) - np.abs(rel[:, 1]) * math.cos(a_h) < r
+            near |= h * math.sin(a_v) - np.abs(rel[:, 2]) * math.cos(a_v) < r
+        return near
 
     def check(self, frame: DepthFrame, q_W: ArrayLike) -> NDArray[np.int8]:
         """P(q) for a batch of query points.

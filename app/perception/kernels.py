@@ -52,7 +52,9 @@ __all__ = [
     "P_SIGN",
     "P_PSI",
     "P_CAM",
+    "P_COVER",
     "N_PARAMS",
+    "cover_extent",
 ]
 
 # layout of the float parameter vector (built once per prepared frame)
@@ -64,7 +66,8 @@ P_P_WC = 30  # (3,): camera origin in F_S
 P_SIGN = 33  # sign of the optical axis' F_S-x component
 P_PSI = 34  # psi_x, psi_y, psi_z
 P_CAM = 37  # fx, fy, cx, cy, min_range, max_range, rel_eps, px_eps
-N_PARAMS = 45
+P_COVER = 45  # cover radius of the widened shield (0: the thesis's square)
+N_PARAMS = 46
 
 _FREE, _COLLISION, _OUT_OF_VIEW = 0, 1, 2
 
@@ -72,6 +75,34 @@ _FREE, _COLLISION, _OUT_OF_VIEW = 0, 1, 2
 def _in(dtype: types.Type, ndim: int) -> types.Array:
     """An input array type of any layout, writable or not (e.g. a frame decoded in place)."""
     return types.Array(dtype, ndim, "A", readonly=True)
+
+
+@numba.njit(types.UniTuple(float64, 2)(float64, float64, float64, float64, float64), cache=True, nogil=True)
+def cover_extent(h, l, psi_x, psi, r):  # type: ignore[no-untyped-def]
+    """Side extents (lo, hi) of a widened shield along one of its axes, about its point.
+
+    In the plane of the shield's normal and that axis, with the camera at the origin,
+    the point at depth ``h`` and offset ``l``: the shield at depth ``h + psi_x``, of
+    half size ``psi``, is widened until the two faces of the camera's view through it
+    are tangent to (or clear of) the circle of radius ``r`` about the point. A face
+    through the camera and a shield edge contains the other axis, so the sphere is
+    inside the view when its circle is inside in both planes. The tangents leave the
+    camera at atan2(l, h) +- asin(r / d), d the point's distance; (NaN, NaN) when the
+    circle reaches the camera's plane or surrounds the camera (no finite shield shows
+    it whole).
+    """
+    d2 = h * h + l * l
+    if not (h > 0.0 and d2 > r * r):
+        return math.nan, math.nan
+    ta = l / h
+    tb = r / math.sqrt(d2 - r * r)
+    p = ta * tb
+    if not (p < 1.0 and p > -1.0):
+        return math.nan, math.nan
+    hs = h + psi_x
+    hi = max(psi, hs * (ta + tb) / (1.0 - p) - l)
+    lo = min(-psi, hs * (ta - tb) / (1.0 + p) - l)
+    return lo, hi
 
 
 @numba.njit(
@@ -105,17 +136,22 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
     min_r, max_r = prm[P_CAM + 4], prm[P_CAM + 5]
     rel_eps, px_eps = prm[P_CAM + 6], prm[P_CAM + 7]
     psi_x, psi_y, psi_z = prm[P_PSI], prm[P_PSI + 1], prm[P_PSI + 2]
+    cover = prm[P_COVER]
     sign = prm[P_SIGN]
     a = prm[P_A_CW : P_A_CW + 9]
-    # shield centre offset in F_C: b_C + A_CW e_x psi_x; corner offsets A_CW (0, +-psi_y, +-psi_z)
+    o0, o1, o2 = prm[P_P_WC], prm[P_P_WC + 1], prm[P_P_WC + 2]
+    # shield centre offset in F_C: b_C + A_CW e_x psi_x; corner offsets A_CW (0, y, z)
+    # for y in (y_lo, y_hi), z in (z_lo, z_hi): +-psi for the thesis's square, per point
+    # for a widened one
     c0 = np.empty(3)
     corner = np.empty((4, 3))
-    dy = (psi_y, -psi_y, -psi_y, psi_y)
-    dz = (psi_z, psi_z, -psi_z, -psi_z)
+    y_lo, y_hi, z_lo, z_hi = -psi_y, psi_y, -psi_z, psi_z
     for r in range(3):
         c0[r] = prm[P_B_C + r] + a[3 * r] * psi_x
-        for k in range(4):
-            corner[k, r] = a[3 * r + 1] * dy[k] + a[3 * r + 2] * dz[k]
+        corner[0, r] = a[3 * r + 1] * y_hi + a[3 * r + 2] * z_hi
+        corner[1, r] = a[3 * r + 1] * y_lo + a[3 * r + 2] * z_hi
+        corner[2, r] = a[3 * r + 1] * y_lo + a[3 * r + 2] * z_lo
+        corner[3, r] = a[3 * r + 1] * y_hi + a[3 * r + 2] * z_lo
     u = np.empty(4)
     v = np.empty(4)
     eu = np.empty(4)
@@ -130,6 +166,16 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
         cc0 = a[0] * qs[0] + a[1] * qs[1] + a[2] * qs[2] + c0[0]
         cc1 = a[3] * qs[0] + a[4] * qs[1] + a[5] * qs[2] + c0[1]
         cc2 = a[6] * qs[0] + a[7] * qs[1] + a[8] * qs[2] + c0[2]
+        if cover > 0.0:
+            y_lo, y_hi = cover_extent(qs[0] - o0, qs[1] - o1, psi_x, psi_y, cover)
+            z_lo, z_hi = cover_extent(qs[0] - o0, qs[2] - o2, psi_x, psi_z, cover)
+            if not (y_lo == y_lo and z_lo == z_lo):
+                continue  # OUT_OF_VIEW: no shield shows the body whole
+            for r in range(3):
+                corner[0, r] = a[3 * r + 1] * y_hi + a[3 * r + 2] * z_hi
+                corner[1, r] = a[3 * r + 1] * y_lo + a[3 * r + 2] * z_hi
+                corner[2, r] = a[3 * r + 1] * y_lo + a[3 * r + 2] * z_lo
+                corner[3, r] = a[3 * r + 1] * y_hi + a[3 * r + 2] * z_lo
         # 1. the view volume (NaN fails every comparison)
         ok = True
         u_lo, u_hi, v_lo, v_hi = math.inf, -math.inf, math.inf, -math.inf
@@ -215,7 +261,6 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
         if res < 0:
             # 4. pixel by pixel on the bounding box grown by one pixel
             res = _FREE
-            o0, o1, o2 = prm[P_P_WC], prm[P_P_WC + 1], prm[P_P_WC + 2]
             R = prm[P_R_WC : P_R_WC + 9]
             h = qs[0] + psi_x - o0
             for i in range(max(i0 - 1, 0), min(i1 + 1, H - 1) + 1):
@@ -228,7 +273,7 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
                     t = h / ddx  # optical depth of the hit (r_C has z = 1)
                     hy = o1 + t * ddy - qs[1]
                     hz = o2 + t * ddz - qs[2]
-                    if t > 0 and abs(hy) <= psi_y and abs(hz) <= psi_z and not (depth[i, j] > t):
+                    if t > 0 and y_lo <= hy <= y_hi and z_lo <= hz <= z_hi and not (depth[i, j] > t):
                         res = _COLLISION
                         break
                 if res == _COLLISION:

@@ -19,6 +19,7 @@ from app.perception.collision import (
     CollisionState,
     effective_depth,
     shield_corners_W,
+    shield_extents,
     shield_rotation_WS,
     shield_view_state,
 )
@@ -45,12 +46,15 @@ def reference_check_point(
     cam: CameraModel = frame.camera
     q = np.asarray(q_W, dtype=float)
     R_WS = shield_rotation_WS(shield, frame.R_WB)
-    corners_C = cam.world_to_camera(shield_corners_W(q[None, :], shield, R_WS), frame.R_WB, frame.p_WB_W)
+    R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
+    y_lo, y_hi, z_lo, z_hi = shield_extents(q[None, :], shield, R_WS, p_WC_W)[0]
+    if np.isnan(y_lo) or np.isnan(z_lo):
+        return CollisionState.OUT_OF_VIEW  # a widened shield cannot show the body whole
+    corners_C = cam.world_to_camera(shield_corners_W(q[None, :], shield, R_WS, p_WC_W), frame.R_WB, frame.p_WB_W)
     in_view = shield_view_state(corners_C, cam)[0]
     if not in_view[0]:
         return CollisionState.OUT_OF_VIEW
     d = effective_depth(frame.depth_m, cam, shield.hole_fill_px) if depth_eff_m is None else depth_eff_m
-    R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
     rays_W = cam.pixel_rays() @ R_WC.T  # (H, W, 3): R_WC @ r_C, r_C with z = 1
     # the shield plane: normal n through q + psi_x n, in-plane axes e_y and e_z of F_S
     # (n = world x for the thesis's shield)
@@ -61,7 +65,7 @@ def reference_check_point(
         hit_W = p_WC_W + t[..., None] * rays_W - c_W
         hy = hit_W @ ey_W
         hz = hit_W @ ez_W
-        covered = (t > 0) & (np.abs(hy) <= shield.psi_y_m) & (np.abs(hz) <= shield.psi_z_m)
+        covered = (t > 0) & (y_lo <= hy) & (hy <= y_hi) & (z_lo <= hz) & (hz <= z_hi)
         blocked = covered & ~(d > t)
     return CollisionState.COLLISION if blocked.any() else CollisionState.FREE
 

@@ -141,6 +141,10 @@ _SCAN_SKIP_RAD = math.radians(10.0)
 _SCAN_SETTLE_S = 0.3
 # a rollout's direction from rest: toward its first sample this far away, metres
 _FACE_M = 0.3
+# a back-out ends this much farther from a remembered return than a rollout must stay
+# (the memory's radius): the retrace is flown without a check of its own, and the
+# autopilot strays from it by up to about a tenth of a metre in its turns, metres
+_BACKOUT_MARGIN_M = 0.1
 # a yaw scan starts only below this fraction of stop_speed_m_s; a vehicle at rest
 # that has not settled that far is waited for (instead of backing out) until this
 # many backout_after_s have passed without an admissible patch
@@ -962,10 +966,11 @@ class HybridPlanner:
         and came back, as after an earlier back-out) are cut out (:func:`untangle`),
         its sharp corners are flown from rest to rest (:func:`retrace`), and it ends
         before the first vertex that comes nearer a remembered point than the
-        memory's radius (and than the vehicle is now). The escape point held, whose
-        way was blocked, is remembered as a dead end; the trail is consumed, so
-        repeated back-outs go further back until it is used up. None when less than
-        one trail step is left, or after ``escape.backout_max`` back-outs.
+        memory's radius and ``_BACKOUT_MARGIN_M`` (and than the vehicle is now). The
+        escape point held, whose way was blocked, is remembered as a dead end; the
+        trail is consumed, so repeated back-outs go further back until it is used up.
+        None when less than one trail step is left, or after ``escape.backout_max``
+        back-outs.
         """
         trail = state.trail_W
         if trail.shape[0] < 2 or state.backouts >= self.cfg.escape.backout_max:
@@ -981,7 +986,8 @@ class HybridPlanner:
         if state.seen is not None and len(state.seen):
             # the trail was checked against the frames it was planned with; what has
             # been seen since (an obstacle it passes close by) ends the back-out short
-            hit = first_intrusion(state.seen.distance(full[q], state.seen.radius_m), state.seen.radius_m)
+            r = state.seen.radius_m + _BACKOUT_MARGIN_M
+            hit = first_intrusion(state.seen.distance(full[q], r), r)
             if hit is not None:
                 q = q[:hit]
         path = full[q]

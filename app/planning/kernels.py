@@ -182,7 +182,7 @@ def trail_pick_kernel(p, last, step2):  # type: ignore[no-untyped-def]
 @numba.njit(
     int64[:, ::1](
         types.Array(int8, 1, "A", readonly=True),
-        _in_vec,
+        types.Array(int8, 1, "A", readonly=True),
         _in_mat,
         _in_mat,
         _in_vec,
@@ -192,18 +192,19 @@ def trail_pick_kernel(p, last, step2):  # type: ignore[no-untyped-def]
     cache=True,
     nogil=True,
 )
-def rollout_verdicts_kernel(states, z_C, off, off0, d_mem, lengths, prm):  # type: ignore[no-untyped-def]
+def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # type: ignore[no-untyped-def]
     """Per rollout (its samples consecutive, ``lengths`` of them): (state, index, blind, remembered).
 
     The rule of :func:`app.planning.patches.check_rollouts`: a leading sample is blind
-    (skipped) while it is OUT_OF_VIEW (2), its shield nearer than the near field in
-    optical depth ``z_C`` and within the half-shield box ahead of the capture point
-    (``off``) or of the rollout's start (``off0``); the first later sample that is not
-    FREE (0) decides, unless a sample comes too near a remembered return first
-    (``d_mem``: distances to it, empty for no memory). ``prm``: (near field, half
-    psi_x, half psi_y, half psi_z, memory radius). ``index`` is -1 for FREE.
+    (skipped) while it is OUT_OF_VIEW (2), in the camera's near field (``near`` 1,
+    :meth:`app.perception.collision.CollisionChecker.near_field`) and within the half-shield box
+    ahead of the capture point (``off``) or of the rollout's start (``off0``); the
+    first later sample that is not FREE (0) decides, unless a sample comes too near a
+    remembered return first (``d_mem``: distances to it, empty for no memory).
+    ``prm``: (half psi_x, half psi_y, half psi_z, memory radius). ``index`` is -1 for
+    FREE.
     """
-    near, hx, hy, hz, r_mem = prm[0], prm[1], prm[2], prm[3], prm[4]
+    hx, hy, hz, r_mem = prm[0], prm[1], prm[2], prm[3]
     use_mem = d_mem.shape[0] > 0
     out = np.empty((lengths.shape[0], 4), dtype=np.int64)
     s = 0
@@ -215,7 +216,7 @@ def rollout_verdicts_kernel(states, z_C, off, off0, d_mem, lengths, prm):  # typ
             ahead = (off[a, 0] >= -hx and abs(off[a, 1]) <= hy and abs(off[a, 2]) <= hz) or (
                 off0[a, 0] >= -hx and abs(off0[a, 1]) <= hy and abs(off0[a, 2]) <= hz
             )
-            if not (states[a] == 2 and z_C[a] < near and ahead):
+            if not (states[a] == 2 and near[a] == 1 and ahead):
                 blind = k
                 break
         i = n

@@ -260,11 +260,9 @@ def check_rollouts(
     r_mem = memory.radius_m if memory is not None else 0.0
     d_mem = memory.distance(p_all, r_mem) if memory is not None else None
     pf = checker.prepare(frame)
-    near_field_m = pf.near_field_m
     sh = checker.shield
     R_WS = pf.R_WS
-    p_shield = p_all + sh.psi_x_m * R_WS[:, 0]
-    z_all = frame.camera.world_to_camera(p_shield, frame.R_WB, frame.p_WB_W)[:, 2]
+    near_all = checker.near_field(frame, p_all).astype(np.int8)
     # offsets sideways and vertically in the shield frame (F_W for the thesis's shield)
     off = (p_all - frame.p_WB_W) @ R_WS
     # ... and that stay in front of the vehicle: within half a shield of where it was
@@ -279,8 +277,8 @@ def check_rollouts(
     # sideways of where it starts, and is blind all the way (the box test and the
     # verdicts: :func:`app.planning.kernels.rollout_verdicts_kernel`)
     lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
-    prm = np.array([near_field_m, 0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m, r_mem])
-    verdicts = rollout_verdicts_kernel(states_all, z_all, off, off0, _NO_DISTANCES if d_mem is None else d_mem, lengths, prm)
+    prm = np.array([0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m, r_mem])
+    verdicts = rollout_verdicts_kernel(states_all, near_all, off, off0, _NO_DISTANCES if d_mem is None else d_mem, lengths, prm)
     out: list[RolloutCheck] = []
     start = 0
     for (state, index, blind, remembered), n in zip(verdicts.tolist(), lengths.tolist()):

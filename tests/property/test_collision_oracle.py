@@ -63,13 +63,16 @@ def _scene(seed: int, cam: CameraModel, yaw_any: bool, corrupt: float, shield: S
     yaw_any=st.booleans(),
     corrupt=st.sampled_from([0.0, 0.02, 0.2]),
     psi=st.tuples(st.floats(0.05, 0.6), st.floats(0.05, 0.6), st.floats(0.05, 0.6)),
+    cover=st.floats(0.0, 1.0),
     hole_fill=st.integers(0, 3),
     block=st.sampled_from([1, 2, 4, 8]),
     facing=st.sampled_from(list(ShieldFacing)),
 )
-def test_fast_checker_equals_dense_reference(seed, hfov, mount_pitch, size, yaw_any, corrupt, psi, hole_fill, block, facing) -> None:
+def test_fast_checker_equals_dense_reference(seed, hfov, mount_pitch, size, yaw_any, corrupt, psi, cover, hole_fill, block, facing) -> None:
     cam = CameraModel.from_config(CameraConfig(width_px=size[0], height_px=size[1], hfov_deg=hfov, mount_pitch_deg=mount_pitch))
-    shield = ShieldConfig(psi_x_m=psi[0], psi_y_m=psi[1], psi_z_m=psi[2], hole_fill_px=hole_fill, facing=facing)
+    # the thesis's square (cover 0) in a third of the cases, else widened by up to psi_x
+    r = 0.0 if cover < 1.0 / 3.0 else psi[0] * (1.5 * cover - 0.5)
+    shield = ShieldConfig(psi_x_m=psi[0], psi_y_m=psi[1], psi_z_m=psi[2], hole_fill_px=hole_fill, facing=facing, cover_radius_m=r)
     frame, q = _scene(seed, cam, yaw_any, corrupt, shield, 24)
     fast = CollisionChecker(cam, shield, block_px=block).check(frame, q)
     ref = reference_check(frame, q, shield)
@@ -84,7 +87,8 @@ def test_fast_checker_equals_reference_on_thousands_of_seeded_points_of_every_st
     cam = CameraModel.from_config(CameraConfig(width_px=96, height_px=54))
     counts = np.zeros(3, int)
     for seed in range(60):
-        shield = ShieldConfig(facing=list(ShieldFacing)[(seed // 4) % 2])  # both with any yaw
+        # both facings with any yaw, the widened shield and the thesis's square
+        shield = ShieldConfig(facing=list(ShieldFacing)[(seed // 4) % 2], cover_radius_m=0.17 * (seed % 2))
         frame, q = _scene(seed, cam, seed % 4 == 0, 0.02 * (seed % 3), shield, 40)
         fast = CollisionChecker(cam, shield).check(frame, q)
         ref = reference_check(frame, q, shield)

@@ -136,14 +136,23 @@ def test_an_obstacle_on_the_left_turns_the_waypoint_right() -> None:
     assert w[0] > p[0]
 
 
-def test_apf_planner_discards_a_waypoint_into_a_wall() -> None:
-    pl = ApfPlanner(PlannerConfig(), CAMERA, ShieldConfig())
+@pytest.mark.parametrize(
+    "shield, reason",
+    [
+        (ShieldConfig(cover_radius_m=0.0), DiscardReason.COLLISION),  # the thesis's square
+        # widened: the way on leaves 20 deg off the heading, and the body beside the
+        # near field's box cannot be seen whole before the wall is reached
+        (ShieldConfig(), DiscardReason.OUT_OF_VIEW),
+    ],
+)
+def test_apf_planner_discards_a_waypoint_into_a_wall(shield: ShieldConfig, reason: DiscardReason) -> None:
+    pl = ApfPlanner(PlannerConfig(), CAMERA, shield)
     p = np.array([0.0, 0.0, 1.5])
     goal = Goal(10.0, 0.0, 1.5)
     st = pl.initial_state(VehicleState(0.0, p), goal)
     st, patch, events = pl.step(st, VehicleState(0.0, p), _frame(p, wall_x=1.2), None)
     assert patch is None and st.outcome is Outcome.RUNNING
-    assert [e.reason for e in events if isinstance(e, PatchDiscarded)] == [DiscardReason.COLLISION]
+    assert [e.reason for e in events if isinstance(e, PatchDiscarded)] == [reason]
 
 
 def test_apf_planner_flies_to_the_goal_plane_in_free_space() -> None:

@@ -15,7 +15,7 @@ from app.errors import DepthFrameError, PerceptionError
 from app.frames import rotation_zxy
 from app.perception import CollisionChecker, CollisionState, effective_depth, first_collision
 from app.perception.camera import CameraModel
-from app.perception.collision import shield_rotation_WS
+from app.perception.collision import shield_extents, shield_rotation_WS
 from app.perception.reference import reference_check, reference_check_point
 
 FREE, COLL, OOV = CollisionState.FREE, CollisionState.COLLISION, CollisionState.OUT_OF_VIEW
@@ -69,7 +69,7 @@ def test_shields_leaving_the_view_volume_are_out_of_view(small_camera, shield, q
 
 
 def test_shield_nearer_than_min_range_is_out_of_view(small_camera) -> None:
-    tiny = ShieldConfig(psi_x_m=0.1, psi_y_m=0.01, psi_z_m=0.01)
+    tiny = ShieldConfig(psi_x_m=0.1, psi_y_m=0.01, psi_z_m=0.01, cover_radius_m=0.0)
     frame = make_frame(small_camera, render_depth(small_camera, np.eye(3), P0, [Wall(20.0)]))
     # camera at x = 0.08: shield plane at 0.15 -> 0.07 m ahead of the lens, < 0.1 m
     assert both(frame, [0.05, 0.0, 1.52], tiny) == OOV
@@ -190,9 +190,11 @@ def test_frame_from_another_camera_is_rejected(small_camera, camera, shield) -> 
 
 
 @pytest.mark.parametrize("yaw_deg", [60.0, 85.0, 150.0, -170.0])
-def test_yawed_vehicle_agrees_with_the_reference_including_views_across_and_against_x(small_camera, shield, yaw_deg) -> None:
+def test_yawed_vehicle_agrees_with_the_reference_including_views_across_and_against_x(small_camera, yaw_deg) -> None:
     # beyond 90 deg the camera looks against world x (the reach image flips sign); near
-    # 90 deg some shields are seen from their far side (decided pixel by pixel)
+    # 90 deg some shields are seen from their far side (decided pixel by pixel). The
+    # thesis's square: a widened world-x shield seen from behind shows no body whole
+    shield = ShieldConfig(cover_radius_m=0.0)
     R = rotation_zxy(0.0, 0.0, np.radians(yaw_deg))
     heading = R[:, 0]
     objs = [Box(tuple(P0 + 3.0 * heading + [0.0, 0.0, 0.2]), (0.6, 0.6, 0.8)), Box(tuple(P0 + 5.0 * heading), (3.0, 3.0, 3.0))]
@@ -247,3 +249,67 @@ def test_shield_rotation_is_identity_for_world_x_and_the_capture_yaw_for_heading
     np.testing.assert_array_equal(shield_rotation_WS(ShieldConfig(), R_WB), np.eye(3))
     R_WS = shield_rotation_WS(ShieldConfig(facing=ShieldFacing.HEADING), R_WB)
     np.testing.assert_allclose(R_WS, rotation_zxy(0.0, 0.0, yaw), atol=1e-12)
+
+
+# ------------------------------------------------------------------ the widened shield
+
+
+def test_an_obstacle_beside_an_oblique_point_passes_the_square_but_not_the_widened_shield(camera) -> None:
+    # a point seen 41.5 deg off the optical axis, 1.35 m deep: the square's view passes
+    # on the inner side of the body, and a box corner 0.10 m from the point (inside the
+    # 0.17 m body) lies just outside that view, yet inside the image
+    frame0 = make_frame(camera, render_depth(camera, np.eye(3), P0, []))
+    c = camera.camera_pose_W(frame0.R_WB, frame0.p_WB_W)[1]
+    q = c + [1.35, 1.196, 0.0]
+    lo, hi = c + [1.20, 1.29, -0.3], c + [1.32, 1.45, 0.3]
+    frame = make_frame(camera, render_depth(camera, np.eye(3), P0, [Box(tuple((lo + hi) / 2), tuple(hi - lo))]))
+    nearest = np.clip(q, lo, hi)
+    assert np.linalg.norm(q - nearest) < 0.17
+    assert both(frame, q, ShieldConfig(cover_radius_m=0.0)) == FREE
+    assert both(frame, q, ShieldConfig()) != FREE
+    # the same point with the box moved 0.2 m further out is FREE for both
+    far = [Box(tuple((lo + hi) / 2 + [0.0, 0.2, 0.0]), tuple(hi - lo))]
+    frame_far = make_frame(camera, render_depth(camera, np.eye(3), P0, far))
+    assert both(frame_far, q + [0.3, 0.0, 0.0], ShieldConfig(cover_radius_m=0.0)) == FREE
+
+
+def test_straight_ahead_the_widened_shield_is_the_square(camera) -> None:
+    frame = make_frame(camera, render_depth(camera, np.eye(3), P0, [Wall(6.0)]))
+    c = camera.camera_pose_W(frame.R_WB, frame.p_WB_W)[1]
+    near = [[0.65, 0.0, 0.0]]  # just beyond the near field's 0.6 m on the axis
+    q = c + np.array(near + [[d, y, z] for d in (1.5, 3.0, 5.0) for y in (-0.3, 0.0, 0.3) for z in (-0.2, 0.2)])
+    e = shield_extents(q, ShieldConfig(), np.eye(3), c)
+    np.testing.assert_array_equal(e, np.tile([-0.35, 0.35, -0.25, 0.25], (len(q), 1)))
+    np.testing.assert_array_equal(
+        CollisionChecker(camera, ShieldConfig()).check(frame, q), CollisionChecker(camera, ShieldConfig(cover_radius_m=0.0)).check(frame, q)
+    )
+
+
+def test_widened_extents_are_tangent_to_the_body_and_contain_the_square() -> None:
+    rng = np.random.default_rng(7)
+    shield = ShieldConfig(psi_x_m=0.3, psi_y_m=0.2, psi_z_m=0.25, cover_radius_m=0.25)
+    R_WS = rotation_zxy(0.0, 0.0, 0.7)
+    c = np.array([1.0, -2.0, 1.5])
+    rel_S = np.column_stack([rng.uniform(-1.0, 6.0, 4000), rng.uniform(-6.0, 6.0, 4000), rng.uniform(-6.0, 6.0, 4000)])
+    q = c + rel_S @ R_WS.T
+    e = shield_extents(q, shield, R_WS, c)
+    ok = ~np.isnan(e).any(axis=1)
+    assert 500 < ok.sum() < 3900  # both cases occur
+    for (h, ly, lz), (y_lo, y_hi, z_lo, z_hi), good in zip(rel_S, e, ok):
+        d_y, d_z = np.hypot(h, ly), np.hypot(h, lz)
+        if not good:
+            # no finite shield shows the sphere: it reaches the camera's plane or a
+            # tangent from the camera to it turns past 90 deg
+            assert h <= 0 or min(d_y, d_z) <= 0.25 or min(np.arcsin(0.25 / d_y) + abs(np.arctan2(ly, h)), np.pi) >= np.pi / 2 - 1e-9 or np.arcsin(0.25 / d_z) + abs(np.arctan2(lz, h)) >= np.pi / 2 - 1e-9
+            continue
+        assert y_lo <= -0.2 and y_hi >= 0.2 and z_lo <= -0.25 and z_hi >= 0.25
+        hs = h + 0.3
+        for l, edge, psi in ((ly, y_hi, 0.2), (ly, y_lo, 0.2), (lz, z_hi, 0.25), (lz, z_lo, 0.25)):
+            # distance from the circle's centre to the face through the camera and the edge
+            a = edge + l
+            dist = abs(h * a - l * hs) / np.hypot(hs, a)
+            if abs(edge) > psi + 1e-12:
+                assert dist == pytest.approx(0.25, abs=1e-9)  # widened: tangent
+            else:
+                assert dist >= 0.25 - 1e-9  # the square already clears the circle
+            assert np.sign(h * a - l * hs) == np.sign(edge)  # the circle on the inner side

@@ -362,11 +362,12 @@ def test_a_back_out_ends_before_a_remembered_obstacle_beside_the_trail() -> None
     # seen 0.2 m beside the trail at x = 0.4 m, after the trail was planned
     seen = PointMemory(points_W=np.array([[0.4, 0.2, 1.5]]), stamps_s=np.array([0.0]))
     patch, backed, _ = _blocked_back_out(trail, seen)
-    # (0.5, 0) is 0.22 m from it, nearer than the memory's 0.25 m: the back-out ends at 0.6 m
-    np.testing.assert_allclose(patch.p_W[-1], [0.6, 0.0, 1.5], atol=1e-9)
+    # (0.6, 0) is 0.28 m from it, nearer than the memory's 0.25 m and the back-out's
+    # 0.1 m margin for the autopilot's straying: the back-out ends at 0.7 m
+    np.testing.assert_allclose(patch.p_W[-1], [0.7, 0.0, 1.5], atol=1e-9)
     np.testing.assert_allclose(patch.v_W[-1], 0.0, atol=1e-9)
-    assert backed.length_m == pytest.approx(0.4, abs=1e-9)
-    assert np.linalg.norm(patch.p_W - [0.4, 0.2, 1.5], axis=1).min() >= 0.25
+    assert backed.length_m == pytest.approx(0.3, abs=1e-9)
+    assert np.linalg.norm(patch.p_W - [0.4, 0.2, 1.5], axis=1).min() >= 0.35
     # without the memory it goes all the way back
     patch2, _, _ = _blocked_back_out(trail)
     np.testing.assert_allclose(patch2.p_W[-1], trail[0], atol=1e-9)
@@ -546,10 +547,10 @@ def test_without_a_block_the_route_is_never_looked_for() -> None:
 
 
 def test_from_rest_the_goal_aim_climbs_no_steeper_than_the_near_field_allows() -> None:
-    # 0.5 m below a goal plane 3 m ahead: the straight climb (9.5 deg) leaves the
+    # 0.7 m below a goal plane 3 m ahead: the straight climb (13 deg) leaves the
     # camera's vertical view just past the near field, from rest where the rollout
     # starts at the vehicle; the aim is lowered to the allowed slope, and flown
-    goal = Goal(3.0, 0.0, 1.5)
+    goal = Goal(3.0, 0.0, 1.7)
     p = (0.0, 0.0, 1.0)
     off = _planner(PlannerConfig(escape=FIXED.model_copy(update={"near_climb_deg": 0.0}), route=NO_ROUTE))
     st, patch, events = off.step(off.initial_state(_vs(0.0, p), goal), _vs(0.0, p), _render(p), None)
@@ -632,9 +633,9 @@ def test_escape_is_left_mid_patch_when_the_goal_rollout_from_the_queue_is_free(c
 @pytest.mark.parametrize(
     "goal_y, face_deg, v, faces",
     [
-        (4.5, 15.0, 0.0, True),  # about 20 deg off the heading, from rest
-        (4.5, 25.0, 0.0, False),  # within the limit
-        (4.5, 0.0, 0.0, False),  # off (the thesis preset)
+        (3.7, 15.0, 0.0, True),  # about 17 deg off the heading, from rest
+        (3.7, 25.0, 0.0, False),  # within the limit
+        (3.7, 0.0, 0.0, False),  # off (the thesis preset)
         (1.0, 15.0, 0.0, False),  # nearly straight ahead
         (4.5, 15.0, 0.8, False),  # moving: the rollout starts ahead, in view
     ],

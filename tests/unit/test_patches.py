@@ -134,10 +134,42 @@ def test_lateral_rollout_leaves_the_view() -> None:
 def test_near_field_grows_with_pitch() -> None:
     from app.frames import rotation_zxy
 
-    level = near_field_depth_m(CAMERA, ShieldConfig(), np.eye(3))
-    pitched = near_field_depth_m(CAMERA, ShieldConfig(), rotation_zxy(0.0, np.radians(10), 0.0))
+    square = ShieldConfig(cover_radius_m=0.0)
+    level = near_field_depth_m(CAMERA, square, np.eye(3))
+    pitched = near_field_depth_m(CAMERA, square, rotation_zxy(0.0, np.radians(10), 0.0))
     assert level == pytest.approx(max(0.35 / 1.0, (0.25 + 0.02) / (90 / CAMERA.fy_px)), rel=1e-6)
     assert pitched > level
+    # widened: the body sphere (0.17 m, centre 0.02 m below the lens) inside the
+    # vertical half view a, the shield 0.25 m beyond its centre
+    a = np.arctan(90 / CAMERA.fy_px)
+    widened = near_field_depth_m(CAMERA, ShieldConfig(), np.eye(3))
+    assert widened == pytest.approx(0.25 + (0.17 + 0.02 * np.cos(a)) / np.sin(a), rel=1e-6)
+    assert near_field_depth_m(CAMERA, ShieldConfig(), rotation_zxy(0.0, np.radians(10), 0.0)) > widened > level
+
+
+def test_the_near_field_of_a_widened_shield_reaches_farther_off_the_axis() -> None:
+    frame = _wall_frame(8.0)
+    c = CAMERA.camera_pose_W(np.eye(3), frame.p_WB_W)[1]
+    square = CollisionChecker(CAMERA, ShieldConfig(cover_radius_m=0.0))
+    widened = CollisionChecker(CAMERA, ShieldConfig())
+    n_sq = near_field_depth_m(CAMERA, ShieldConfig(cover_radius_m=0.0), np.eye(3))
+    n_wd = near_field_depth_m(CAMERA, ShieldConfig(), np.eye(3))
+    # straight ahead of the body (0.02 m below the lens): the point's shield plane
+    # against the near field depth
+    dz = frame.p_WB_W[2] - c[2]
+    ahead = c + np.array([[d - 0.25, 0.0, dz] for d in (n_sq - 0.01, n_sq + 0.01, n_wd - 0.01, n_wd + 0.01)])
+    assert square.near_field(frame, ahead).tolist() == [True, False, False, False]
+    assert widened.near_field(frame, ahead).tolist() == [True, True, True, False]
+    # 0.7 m deep, 35 deg aside: beyond the straight-ahead near field, yet the body
+    # sphere meets the 45 deg edge of the view (0.7 sin 45 - 0.49 cos 45 < 0.17)
+    side = c + np.array([[0.7, 0.7 * np.tan(np.radians(35.0)), 0.0]])
+    assert widened.near_field(frame, side).tolist() == [True]
+    assert square.near_field(frame, side).tolist() == [False]
+    # where it is not near, the widened shield of a point in view is in view
+    q = c + np.column_stack([np.linspace(0.3, 3.0, 400), np.linspace(-1.0, 1.0, 400) ** 3, np.zeros(400)])
+    far = ~widened.near_field(frame, q)
+    in_front = np.abs(q[:, 1] - c[1]) < 0.5 * (q[:, 0] - c[0])  # well inside the 45 deg view
+    assert (widened.check(frame, q[far & in_front]) != CollisionState.OUT_OF_VIEW).all()
 
 
 def test_a_sideways_move_in_the_near_field_is_never_skipped_as_blind() -> None:
