@@ -197,12 +197,12 @@ def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # ty
 
     The rule of :func:`app.planning.patches.check_rollouts`: a leading sample is blind
     (skipped) while it is OUT_OF_VIEW (2), in the camera's near field (``near`` 1,
-    :meth:`app.perception.collision.CollisionChecker.near_field`) and within the half-shield box
-    ahead of the capture point (``off``) or of the rollout's start (``off0``); the
-    first later sample that is not FREE (0) decides, unless a sample comes too near a
-    remembered return first (``d_mem``: distances to it, empty for no memory).
-    ``prm``: (half psi_x, half psi_y, half psi_z, memory radius). ``index`` is -1 for
-    FREE.
+    :meth:`app.perception.collision.CollisionChecker.near_field`) and within the
+    half-shield box ahead of the capture point (``off``) or of the rollout's start
+    (``off0``); the first later sample that is not FREE (0) decides, unless a sample
+    comes too near a remembered return first (``d_mem``: distances to it, empty for
+    no memory). ``prm``: (half psi_x, half psi_y, half psi_z, memory radius).
+    ``index`` is -1 for FREE.
     """
     hx, hy, hz, r_mem = prm[0], prm[1], prm[2], prm[3]
     use_mem = d_mem.shape[0] > 0

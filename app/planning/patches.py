@@ -225,9 +225,11 @@ def check_rollout(
     """Batch collision check of every rollout sample against one depth frame.
 
     Samples are checked in one call; the first sample that is not FREE decides.
-    Leading samples that are OUT_OF_VIEW while their shield is nearer to the camera
-    than the near field (:func:`~app.perception.collision.near_field_depth_m`) are
-    the vehicle's immediate surroundings, which no camera of this field of view can show whole and which the
+    Leading samples that are OUT_OF_VIEW while they lie in the camera's near field
+    (:meth:`~app.perception.collision.CollisionChecker.near_field`: the square's
+    plane nearer than :func:`~app.perception.collision.near_field_depth_m`, or the
+    body sphere too near the camera for its offset) are the vehicle's immediate
+    surroundings, which no camera of this field of view can show whole and which the
     previous patch's T_safety tail was checked through from an earlier frame: they are
     skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
     (psi_y / 2, psi_z / 2) of the vehicle's position at capture or of the rollout's
