@@ -372,17 +372,18 @@ def near_field_depth_m(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[
     float
         Depth along the optical axis, metres.
     """
-    # tilt against the shield's normal (F_S, :func:`shield_rotation_WS`); a camera
-    # tilted by more than its half field of view sees no shield straight ahead at any
-    # depth: a sliver is kept so the bound stays finite
-    ang_h, ang_v = _view_edges(camera, shield, R_WB)
+    return _near_depth(camera, shield, _view_edges(camera, shield, R_WB), shield.cover_radius_m)
+
+
+def _near_depth(camera: CameraModel, shield: ShieldConfig, edges: tuple[float, float], r: float) -> float:
+    """:func:`near_field_depth_m` for the view edges ``edges`` and the cover radius ``r``."""
+    ang_h, ang_v = edges
     off = camera.p_BC_B
     near = max(
         (shield.psi_y_m + abs(off[1])) / math.tan(ang_h),
         (shield.psi_z_m + abs(off[2])) / math.tan(ang_v),
         camera.min_range_m,
     )
-    r = shield.cover_radius_m
     if r > 0.0:
         # a widened shield shows the body sphere whole once the sphere is inside the
         # view's edge at angle a: its centre, |offset| aside, at depth h with
@@ -396,7 +397,9 @@ def _view_edges(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.floa
     """Angles (horizontal, vertical) of the view's nearer edges from the shield's normal.
 
     The half fields of view less the optical axis' azimuth and elevation against the
-    shield frame's x axis at capture (kept above a sliver, so bounds stay finite).
+    shield frame's x axis (F_S, :func:`shield_rotation_WS`) at capture. A camera tilted
+    by more than its half field of view sees no shield straight ahead at any depth: a
+    sliver is kept so the bounds stay finite.
     """
     R_WC, _ = camera.camera_pose_W(R_WB, np.zeros(3))
     axis_W = shield_rotation_WS(shield, R_WB).T @ R_WC[:, 2]
@@ -438,10 +441,9 @@ class PreparedFrame:
         F_W -> F_S rotation; query points enter as ``R_SW @ q_W``.
     R_WS : (3, 3) float
         Its inverse, :func:`shield_rotation_WS` of the capture attitude.
-    near_field_m : float
-        :func:`near_field_depth_m` at the capture attitude.
     near_square_m : float
-        The same for the thesis's square (``cover_radius_m`` = 0).
+        :func:`near_field_depth_m` at the capture attitude for the thesis's square
+        (``cover_radius_m`` = 0).
     view_edges_rad : (float, float)
         Angles of the view's nearer edges from the shield's normal, horizontal and
         vertical (the half fields of view less the axis' azimuth and elevation).
@@ -472,7 +474,6 @@ class PreparedFrame:
     sign: float
     R_SW: NDArray[np.float64]
     R_WS: NDArray[np.float64]
-    near_field_m: float
     near_square_m: float
     view_edges_rad: tuple[float, float]
     A_CW: NDArray[np.float64]
@@ -595,6 +596,7 @@ class CollisionChecker:
         params[P_PSI : P_PSI + 3] = (sh.psi_x_m, sh.psi_y_m, sh.psi_z_m)
         params[P_CAM : P_CAM + 8] = self._cam_params
         params[P_COVER] = sh.cover_radius_m
+        edges = _view_edges(cam, self.shield, frame.R_WB)
         prepared = PreparedFrame(
             frame=frame,
             depth_eff_m=d_eff,
@@ -602,9 +604,8 @@ class CollisionChecker:
             sign=sign,
             R_SW=R_SW,
             R_WS=R_WS,
-            near_field_m=near_field_depth_m(cam, self.shield, frame.R_WB),
-            near_square_m=near_field_depth_m(cam, self.shield.model_copy(update={"cover_radius_m": 0.0}), frame.R_WB),
-            view_edges_rad=_view_edges(cam, self.shield, frame.R_WB),
+            near_square_m=_near_depth(cam, self.shield, edges, 0.0),
+            view_edges_rad=edges,
             A_CW=A_CW,
             b_C=b_C,
             R_WC=R_WC,
@@ -652,7 +653,7 @@ class CollisionChecker:
         sh = self.shield
         rel = q @ pf.R_WS - pf.p_WC_W  # in F_S, from the camera
         # optical depth of the square's plane, q + psi_x along the shield's normal
-        z = (rel + sh.psi_x_m * np.array([1.0, 0.0, 0.0])) @ pf.R_WC[:, 2]
+        z = rel @ pf.R_WC[:, 2] + sh.psi_x_m * pf.R_WC[0, 2]
         near = z < pf.near_square_m
         r = sh.cover_radius_m
         if r > 0.0:
