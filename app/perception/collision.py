@@ -116,6 +116,9 @@ from app.perception.kernels import (
 __all__ = [
     "CollisionState",
     "CollisionChecker",
+    "NEAR_DEPTH",
+    "NEAR_NONE",
+    "NEAR_SPHERE",
     "PreparedFrame",
     "effective_depth",
     "first_collision",
@@ -125,6 +128,10 @@ __all__ = [
     "shield_rotation_WS",
     "shield_view_state",
 ]
+
+# :meth:`CollisionChecker.near_field_kind`: not near, near by the depth of the square's
+# plane, near only by the body sphere beside the view's edge
+NEAR_NONE, NEAR_DEPTH, NEAR_SPHERE = 0, 1, 2
 
 # relative margin of the certificates: a shield is decided without its pixels only when
 # the depth comparison holds by more than floating-point noise
@@ -441,9 +448,8 @@ class PreparedFrame:
         F_W -> F_S rotation; query points enter as ``R_SW @ q_W``.
     R_WS : (3, 3) float
         Its inverse, :func:`shield_rotation_WS` of the capture attitude.
-    near_square_m : float
-        :func:`near_field_depth_m` at the capture attitude for the thesis's square
-        (``cover_radius_m`` = 0).
+    near_depth_m : float
+        :func:`near_field_depth_m` at the capture attitude.
     view_edges_rad : (float, float)
         Angles of the view's nearer edges from the shield's normal, horizontal and
         vertical (the half fields of view less the axis' azimuth and elevation).
@@ -474,7 +480,7 @@ class PreparedFrame:
     sign: float
     R_SW: NDArray[np.float64]
     R_WS: NDArray[np.float64]
-    near_square_m: float
+    near_depth_m: float
     view_edges_rad: tuple[float, float]
     A_CW: NDArray[np.float64]
     b_C: NDArray[np.float64]
@@ -604,7 +610,7 @@ class CollisionChecker:
             sign=sign,
             R_SW=R_SW,
             R_WS=R_WS,
-            near_square_m=_near_depth(cam, self.shield, edges, 0.0),
+            near_depth_m=_near_depth(cam, self.shield, edges, self.shield.cover_radius_m),
             view_edges_rad=edges,
             A_CW=A_CW,
             b_C=b_C,
@@ -630,13 +636,14 @@ class CollisionChecker:
     def near_field(self, frame: DepthFrame, q_W: ArrayLike) -> NDArray[np.bool_]:
         """Which points lie in the camera's near field of ``frame``, where no shield is seen whole.
 
-        A point is near when its square's plane is nearer than the near field of the
-        thesis's square (:func:`near_field_depth_m` with ``cover_radius_m`` = 0), or,
-        for a widened shield, when its body sphere is too near the camera for its
-        offset to lie inside the view: at depth h and offset o from the camera along
-        an axis of the shield frame, ``h sin a - |o| cos a < r`` for the view's edge
-        angle a on that axis. Straight ahead the second is :func:`near_field_depth_m`;
-        off the axis it reaches farther, as the sphere meets the view's edge sooner.
+        A point is near when its square's plane is nearer than
+        :func:`near_field_depth_m`, or, for a widened shield, when its body sphere is
+        too near the camera for its offset to lie inside the view: at depth h and
+        offset o from the camera along an axis of the shield frame,
+        ``h sin a - |o| cos a < r`` for the view's edge angle a on that axis. Straight
+        ahead of the body the two agree; off the axis the second reaches farther, as
+        the sphere meets the view's edge sooner. :meth:`near_field_kind` tells the two
+        apart.
 
         Parameters
         ----------
@@ -648,20 +655,33 @@ class CollisionChecker:
         -------
         (N,) bool
         """
+        return self.near_field_kind(frame, q_W) != NEAR_NONE
+
+    def near_field_kind(self, frame: DepthFrame, q_W: ArrayLike) -> NDArray[np.int8]:
+        """Why each point is in the near field (:meth:`near_field`), as int8 codes.
+
+        :data:`NEAR_DEPTH` (1) when its square's plane is nearer than
+        :func:`near_field_depth_m`: the vehicle's immediate surroundings ahead of the
+        camera, too close for any shield there to be shown. :data:`NEAR_SPHERE` (2)
+        when only its body sphere is too near the camera for its offset: a point off
+        the axis, beyond that depth, whose body the view cannot hold whole (the side
+        it lies towards may be in no frame). :data:`NEAR_NONE` (0) otherwise.
+        """
         q = np.asarray(q_W, dtype=float).reshape(-1, 3)
         pf = self.prepare(frame)
         sh = self.shield
         rel = q @ pf.R_WS - pf.p_WC_W  # in F_S, from the camera
         # optical depth of the square's plane, q + psi_x along the shield's normal
         z = rel @ pf.R_WC[:, 2] + sh.psi_x_m * pf.R_WC[0, 2]
-        near = z < pf.near_square_m
+        kind = np.where(z < pf.near_depth_m, NEAR_DEPTH, NEAR_NONE).astype(np.int8)
         r = sh.cover_radius_m
         if r > 0.0:
             a_h, a_v = pf.view_edges_rad
             h = rel[:, 0]
-            near |= h * math.sin(a_h) - np.abs(rel[:, 1]) * math.cos(a_h) < r
-            near |= h * math.sin(a_v) - np.abs(rel[:, 2]) * math.cos(a_v) < r
-        return near
+            sphere = h * math.sin(a_h) - np.abs(rel[:, 1]) * math.cos(a_h) < r
+            sphere |= h * math.sin(a_v) - np.abs(rel[:, 2]) * math.cos(a_v) < r
+            kind[sphere & (kind == NEAR_NONE)] = NEAR_SPHERE
+        return kind
 
     def check(self, frame: DepthFrame, q_W: ArrayLike) -> NDArray[np.int8]:
         """P(q) for a batch of query points.

@@ -196,13 +196,15 @@ def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # ty
     """Per rollout (its samples consecutive, ``lengths`` of them): (state, index, blind, remembered).
 
     The rule of :func:`app.planning.patches.check_rollouts`: a leading sample is blind
-    (skipped) while it is OUT_OF_VIEW (2), in the camera's near field (``near`` 1,
-    :meth:`app.perception.collision.CollisionChecker.near_field`) and within the
-    half-shield box ahead of the capture point (``off``) or of the rollout's start
+    (skipped) while it is OUT_OF_VIEW (2), in the camera's near field (``near`` 1 or
+    2, :meth:`app.perception.collision.CollisionChecker.near_field_kind`) and within
+    the half-shield box ahead of the capture point (``off``) or of the rollout's start
     (``off0``); the first later sample that is not FREE (0) decides, unless a sample
     comes too near a remembered return first (``d_mem``: distances to it, empty for
-    no memory). ``prm``: (half psi_x, half psi_y, half psi_z, memory radius).
-    ``index`` is -1 for FREE.
+    no memory). A rollout blind all the way that has a sample near only by its body
+    sphere (``near`` 2, beside the view's edge) is OUT_OF_VIEW at the first such
+    sample: nothing of it was seen. ``prm``: (half psi_x, half psi_y, half psi_z,
+    memory radius). ``index`` is -1 for FREE.
     """
     hx, hy, hz, r_mem = prm[0], prm[1], prm[2], prm[3]
     use_mem = d_mem.shape[0] > 0
@@ -216,7 +218,7 @@ def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # ty
             ahead = (off[a, 0] >= -hx and abs(off[a, 1]) <= hy and abs(off[a, 2]) <= hz) or (
                 off0[a, 0] >= -hx and abs(off0[a, 1]) <= hy and abs(off0[a, 2]) <= hz
             )
-            if not (states[a] == 2 and near[a] == 1 and ahead):
+            if not (states[a] == 2 and near[a] != 0 and ahead):
                 blind = k
                 break
         i = n
@@ -224,6 +226,11 @@ def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # ty
             if states[s + k] != 0:
                 i = k
                 break
+        if blind == n:
+            for k in range(n):
+                if near[s + k] == 2:
+                    i = k
+                    break
         j = n
         if use_mem:
             lim = min(r_mem, d_mem[s])

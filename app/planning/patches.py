@@ -234,6 +234,11 @@ def check_rollout(
     skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
     (psi_y / 2, psi_z / 2) of the vehicle's position at capture or of the rollout's
     start (the queued end: checked, from an earlier frame, with the patch it ends).
+    A rollout blind all the way is FREE only if every sample is near by the square's
+    plane (:meth:`~app.perception.collision.CollisionChecker.near_field_kind`): one
+    that creeps off the axis, near only because its body sphere meets the view's
+    edge, is OUT_OF_VIEW until it reaches a sample that is checked FREE, since the
+    side it moves along was in no frame.
 
     With a point ``memory`` (:class:`app.perception.memory.PointMemory`), every
     sample, the near field included, is also checked against the returns of recent
@@ -264,7 +269,7 @@ def check_rollouts(
     pf = checker.prepare(frame)
     sh = checker.shield
     R_WS = pf.R_WS
-    near_all = checker.near_field(frame, p_all).astype(np.int8)
+    near_all = checker.near_field_kind(frame, p_all)
     # offsets sideways and vertically in the shield frame (F_W for the thesis's shield)
     off = (p_all - frame.p_WB_W) @ R_WS
     # ... and that stay in front of the vehicle: within half a shield of where it was

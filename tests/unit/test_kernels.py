@@ -72,6 +72,20 @@ def test_rollout_and_headings_accept_views_and_read_only_arrays() -> None:
     np.testing.assert_array_equal(follow_yaw(v, 0.0, 0.3, 1.0, 0.02), follow_yaw(v.copy(), 0.0, 0.3, 1.0, 0.02))
 
 
+def test_rollout_verdicts_need_a_checked_free_sample_after_a_blind_run_beside_the_view() -> None:
+    # three rollouts of three samples, all OUT_OF_VIEW and inside the blind box except
+    # where said; near: 1 by depth, 2 by the sphere beside the view's edge
+    states = np.array([2, 2, 2, 2, 2, 2, 2, 2, 0], dtype=np.int8)
+    near = np.array([1, 1, 1, 1, 2, 2, 1, 2, 0], dtype=np.int8)
+    off = np.zeros((9, 3))
+    lengths = np.array([3, 3, 3], dtype=np.int64)
+    prm = np.array([0.125, 0.175, 0.125, 0.0])
+    out = rollout_verdicts_kernel(states, near, off, off, np.zeros(0), lengths, prm)
+    # blind by depth all the way: FREE; blind beside the view all the way: OUT_OF_VIEW
+    # at its first such sample; blind beside the view, then checked FREE: FREE
+    assert out.tolist() == [[0, -1, 3, 0], [2, 1, 3, 0], [0, -1, 2, 0]]
+
+
 @pytest.mark.parametrize(
     "kernel, args",
     [

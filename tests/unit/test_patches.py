@@ -191,6 +191,53 @@ def test_a_move_behind_the_camera_is_never_skipped_as_blind() -> None:
     assert np.all(r.p_W[: v.blind, 0] >= -0.5 * ShieldConfig().psi_x_m)
 
 
+def test_near_field_kind_tells_the_depth_near_field_from_the_sphere_beside_the_edge() -> None:
+    from app.perception.collision import NEAR_DEPTH, NEAR_NONE, NEAR_SPHERE
+
+    frame = _wall_frame(8.0)
+    c = CAMERA.camera_pose_W(np.eye(3), frame.p_WB_W)[1]
+    widened = CollisionChecker(CAMERA, ShieldConfig())
+    square = CollisionChecker(CAMERA, ShieldConfig(cover_radius_m=0.0))
+    n_wd = near_field_depth_m(CAMERA, ShieldConfig(), np.eye(3))
+    dz = frame.p_WB_W[2] - c[2]
+    q = c + np.array(
+        [
+            [n_wd - 0.25 - 0.01, 0.0, dz],  # straight ahead, the plane just inside the near field
+            [n_wd - 0.25 + 0.01, 0.0, dz],  # just beyond it
+            [0.7, 0.7 * np.tan(np.radians(35.0)), 0.0],  # beyond it, 35 deg aside: the sphere meets the edge
+            [2.0, 0.0, 0.0],
+        ]
+    )
+    assert widened.near_field_kind(frame, q).tolist() == [NEAR_DEPTH, NEAR_NONE, NEAR_SPHERE, NEAR_NONE]
+    np.testing.assert_array_equal(widened.near_field(frame, q), widened.near_field_kind(frame, q) != NEAR_NONE)
+    # the thesis's square has no sphere: its near field is the depth alone
+    assert NEAR_SPHERE not in square.near_field_kind(frame, q).tolist()
+
+
+def test_a_creep_blind_all_the_way_beside_the_view_is_out_of_view() -> None:
+    from app.perception.collision import NEAR_DEPTH, NEAR_SPHERE
+
+    # from rest just ahead of the lens, 0.15 m forward and 0.16 m aside: within half a
+    # shield of the start all the way, every sample in the near field, none seen; the
+    # samples past the near field's depth are near only because their body sphere
+    # meets the view's edge, on a side no frame has shown
+    checker = CollisionChecker(CAMERA, ShieldConfig())
+    frame = _wall_frame(8.0)
+    r = ENGINE.rollout(LawMode.ESCAPE, 0.0, (0.4, 0.12, 1.5), (0, 0, 0), (0.55, 0.28, 1.5))
+    kind = checker.near_field_kind(frame, r.p_W)
+    assert kind[0] == NEAR_DEPTH and kind[-1] == NEAR_SPHERE
+    v = check_rollout(checker, frame, r)
+    assert v.blind == len(r)
+    assert v.state is CollisionState.OUT_OF_VIEW
+    assert v.index == int(np.argmax(kind == NEAR_SPHERE))
+    # the same creep kept inside the near field's depth is the vehicle's immediate
+    # surroundings, checked through from earlier frames: flown
+    r = ENGINE.rollout(LawMode.ESCAPE, 0.0, (0.2, 0.0, 1.5), (0, 0, 0), (0.35, 0.15, 1.5))
+    assert (checker.near_field_kind(frame, r.p_W) == NEAR_DEPTH).all()
+    v = check_rollout(checker, frame, r)
+    assert (v.state, v.blind) == (CollisionState.FREE, len(r))
+
+
 def test_retrace_follows_the_polyline_rest_to_rest_within_the_limits() -> None:
     from app.planning.patches import retrace
 
