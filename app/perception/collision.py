@@ -133,6 +133,9 @@ __all__ = [
 # plane, near only by the body sphere beside the view's edge
 NEAR_NONE, NEAR_DEPTH, NEAR_SPHERE = 0, 1, 2
 
+# the near field's edge angles are at least this fraction of the level body's
+_NEAR_TILT_FRACTION = 0.5
+
 # relative margin of the certificates: a shield is decided without its pixels only when
 # the depth comparison holds by more than floating-point noise
 _REL_EPS = 1e-6
@@ -453,6 +456,12 @@ class PreparedFrame:
     view_edges_rad : (float, float)
         Angles of the view's nearer edges from the shield's normal, horizontal and
         vertical (the half fields of view less the axis' azimuth and elevation).
+    near_edges_rad : (float, float)
+        ``view_edges_rad``, each at least half the level body's (the camera's mount
+        alone tilting it): the edges of the near field of
+        :meth:`CollisionChecker.near_field`.
+    near_edges_depth_m : float
+        :func:`near_field_depth_m` for those edges.
     A_CW : (3, 3) float
         Shield-frame-to-camera rotation, ``p_C = A_CW @ p_S + b_C``.
     b_C : (3,) float
@@ -482,6 +491,8 @@ class PreparedFrame:
     R_WS: NDArray[np.float64]
     near_depth_m: float
     view_edges_rad: tuple[float, float]
+    near_edges_rad: tuple[float, float]
+    near_edges_depth_m: float
     A_CW: NDArray[np.float64]
     b_C: NDArray[np.float64]
     R_WC: NDArray[np.float64]
@@ -603,6 +614,9 @@ class CollisionChecker:
         params[P_CAM : P_CAM + 8] = self._cam_params
         params[P_COVER] = sh.cover_radius_m
         edges = _view_edges(cam, self.shield, frame.R_WB)
+        # the near field's edges: a tilt beyond half the level view's counts as half
+        level = _view_edges(cam, self.shield, R_WS)
+        near_edges = (max(edges[0], _NEAR_TILT_FRACTION * level[0]), max(edges[1], _NEAR_TILT_FRACTION * level[1]))
         prepared = PreparedFrame(
             frame=frame,
             depth_eff_m=d_eff,
@@ -612,6 +626,8 @@ class CollisionChecker:
             R_WS=R_WS,
             near_depth_m=_near_depth(cam, self.shield, edges, self.shield.cover_radius_m),
             view_edges_rad=edges,
+            near_edges_rad=near_edges,
+            near_edges_depth_m=_near_depth(cam, self.shield, near_edges, self.shield.cover_radius_m),
             A_CW=A_CW,
             b_C=b_C,
             R_WC=R_WC,
@@ -645,6 +661,13 @@ class CollisionChecker:
         the sphere meets the view's edge sooner. :meth:`near_field_kind` tells the two
         apart.
 
+        The edge angles are the view's at capture, but never less than half the level
+        body's (``PreparedFrame.near_edges_rad``): a body tilted in flight (pitched to
+        accelerate or brake, rolled in a turn) narrows the view on one side, and at a
+        tilt of the half field of view the near field would reach every depth, so that
+        a rollout straight ahead would be flown blind through space no frame has
+        shown. Beyond the bounded near field such points are out of view, not near.
+
         Parameters
         ----------
         frame : DepthFrame
@@ -661,8 +684,9 @@ class CollisionChecker:
         """Why each point is in the near field (:meth:`near_field`), as int8 codes.
 
         :data:`NEAR_DEPTH` (1) when its square's plane is nearer than
-        :func:`near_field_depth_m`: the vehicle's immediate surroundings ahead of the
-        camera, too close for any shield there to be shown. :data:`NEAR_SPHERE` (2)
+        :func:`near_field_depth_m` (for the near field's edges): the vehicle's
+        immediate surroundings ahead of the camera, too close for any shield there to
+        be shown. :data:`NEAR_SPHERE` (2)
         when only its body sphere is too near the camera for its offset: a point off
         the axis, beyond that depth, whose body the view cannot hold whole (the side
         it lies towards may be in no frame). :data:`NEAR_NONE` (0) otherwise.
@@ -673,10 +697,10 @@ class CollisionChecker:
         rel = q @ pf.R_WS - pf.p_WC_W  # in F_S, from the camera
         # optical depth of the square's plane, q + psi_x along the shield's normal
         z = rel @ pf.R_WC[:, 2] + sh.psi_x_m * pf.R_WC[0, 2]
-        kind = np.where(z < pf.near_depth_m, NEAR_DEPTH, NEAR_NONE).astype(np.int8)
+        kind = np.where(z < pf.near_edges_depth_m, NEAR_DEPTH, NEAR_NONE).astype(np.int8)
         r = sh.cover_radius_m
         if r > 0.0:
-            a_h, a_v = pf.view_edges_rad
+            a_h, a_v = pf.near_edges_rad
             h = rel[:, 0]
             sphere = h * math.sin(a_h) - np.abs(rel[:, 1]) * math.cos(a_h) < r
             sphere |= h * math.sin(a_v) - np.abs(rel[:, 2]) * math.cos(a_v) < r

@@ -228,10 +228,10 @@ def check_rollout(
     Leading samples that are OUT_OF_VIEW while they lie in the camera's near field
     (:meth:`~app.perception.collision.CollisionChecker.near_field`: the square's
     plane nearer than :func:`~app.perception.collision.near_field_depth_m`, or the
-    body sphere too near the camera for its offset) are the vehicle's immediate
-    surroundings, which no camera of this field of view can show whole and which the
-    previous patch's T_safety tail was checked through from an earlier frame: they are
-    skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
+    body sphere too near the camera for its offset, bounded however the body is
+    tilted) are the vehicle's immediate surroundings, which no camera of this field
+    of view can show whole and which the previous patch's T_safety tail was checked
+    through from an earlier frame: they are skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
     (psi_y / 2, psi_z / 2) of the vehicle's position at capture or of the rollout's
     start (the queued end: checked, from an earlier frame, with the patch it ends).
     A rollout blind all the way is FREE only if every sample is near by the square's

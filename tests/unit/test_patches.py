@@ -238,6 +238,44 @@ def test_a_creep_blind_all_the_way_beside_the_view_is_out_of_view() -> None:
     assert (v.state, v.blind) == (CollisionState.FREE, len(r))
 
 
+def test_a_tilted_camera_does_not_stretch_the_near_field_ahead() -> None:
+    from app.frames import rotation_zxy
+
+    # pitched nose down by the half vertical field of view (hard acceleration): the
+    # way ahead at the vehicle's height is above the view at every depth, and the
+    # tilted view's own near field would reach every depth. The near field is that
+    # of a view tilted by half as much, so a rollout straight ahead is out of view
+    # where it leaves it, never flown blind for metres
+    half_v = math.atan((CAMERA.height_px / 2) / CAMERA.fy_px)
+    p = np.array([0.0, 0.0, 1.5])
+    R_WB = rotation_zxy(0.0, half_v + math.radians(1.0), 0.0)
+    R_WC, _ = CAMERA.camera_pose_W(R_WB, p)
+    assert R_WC[0, 2] > 0.5 and R_WC[2, 2] < 0.0  # looking ahead and down
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), 8.0, np.float32)
+    frame = DepthFrame(depth, 0.0, R_WB, p, CAMERA)
+    checker = CollisionChecker(CAMERA, ShieldConfig())
+    r = ENGINE.rollout(LawMode.GOAL, 0.0, (0.0, 0, 1.5), (3.0, 0, 0), (20.0, 0.0, 1.5))
+    assert r.p_W[-1, 0] > 2.5
+    assert near_field_depth_m(CAMERA, ShieldConfig(), R_WB) > r.p_W[-1, 0] + 1.0
+    half = rotation_zxy(0.0, 0.5 * half_v, 0.0)
+    bound = near_field_depth_m(CAMERA, ShieldConfig(), half)
+    assert bound < 1.5
+    near = checker.near_field(frame, r.p_W)
+    assert near[0] and not near[-1]
+    v = check_rollout(checker, frame, r)
+    assert v.state is CollisionState.OUT_OF_VIEW
+    assert r.p_W[v.index, 0] < bound + 0.1  # the first sample past the near field
+    # tilted by less than half, the near field is the tilted view's own
+    R_WB = rotation_zxy(0.0, 0.4 * half_v, 0.0)
+    frame = DepthFrame(depth, 0.0, R_WB, p, CAMERA)
+    n = near_field_depth_m(CAMERA, ShieldConfig(), R_WB)
+    c = CAMERA.camera_pose_W(R_WB, p)[1]
+    axis = CAMERA.camera_pose_W(R_WB, p)[0][:, 2]
+    # points straight ahead at the lens's height, their shield planes either side of it
+    q = np.array([[c[0] + (n + e) / axis[0] - 0.25, c[1], c[2]] for e in (-0.02, 0.02)])
+    assert checker.near_field(frame, q).tolist() == [True, False]
+
+
 def test_retrace_follows_the_polyline_rest_to_rest_within_the_limits() -> None:
     from app.planning.patches import retrace
 
