@@ -451,8 +451,6 @@ class PreparedFrame:
         F_W -> F_S rotation; query points enter as ``R_SW @ q_W``.
     R_WS : (3, 3) float
         Its inverse, :func:`shield_rotation_WS` of the capture attitude.
-    near_depth_m : float
-        :func:`near_field_depth_m` at the capture attitude.
     view_edges_rad : (float, float)
         Angles of the view's nearer edges from the shield's normal, horizontal and
         vertical (the half fields of view less the axis' azimuth and elevation).
@@ -489,7 +487,6 @@ class PreparedFrame:
     sign: float
     R_SW: NDArray[np.float64]
     R_WS: NDArray[np.float64]
-    near_depth_m: float
     view_edges_rad: tuple[float, float]
     near_edges_rad: tuple[float, float]
     near_edges_depth_m: float
@@ -624,7 +621,6 @@ class CollisionChecker:
             sign=sign,
             R_SW=R_SW,
             R_WS=R_WS,
-            near_depth_m=_near_depth(cam, self.shield, edges, self.shield.cover_radius_m),
             view_edges_rad=edges,
             near_edges_rad=near_edges,
             near_edges_depth_m=_near_depth(cam, self.shield, near_edges, self.shield.cover_radius_m),
@@ -686,10 +682,10 @@ class CollisionChecker:
         :data:`NEAR_DEPTH` (1) when its square's plane is nearer than
         :func:`near_field_depth_m` (for the near field's edges): the vehicle's
         immediate surroundings ahead of the camera, too close for any shield there to
-        be shown. :data:`NEAR_SPHERE` (2)
-        when only its body sphere is too near the camera for its offset: a point off
-        the axis, beyond that depth, whose body the view cannot hold whole (the side
-        it lies towards may be in no frame). :data:`NEAR_NONE` (0) otherwise.
+        be shown. :data:`NEAR_SPHERE` (2) when only its body sphere is too near the
+        camera for its offset: a point off the axis, beyond that depth, whose body the
+        view cannot hold whole (the side it lies towards may be in no frame).
+        :data:`NEAR_NONE` (0) otherwise.
         """
         q = np.asarray(q_W, dtype=float).reshape(-1, 3)
         pf = self.prepare(frame)

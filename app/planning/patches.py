@@ -231,14 +231,15 @@ def check_rollout(
     body sphere too near the camera for its offset, bounded however the body is
     tilted) are the vehicle's immediate surroundings, which no camera of this field
     of view can show whole and which the previous patch's T_safety tail was checked
-    through from an earlier frame: they are skipped, not treated as OUT_OF_VIEW, as long as they stay within half a shield
-    (psi_y / 2, psi_z / 2) of the vehicle's position at capture or of the rollout's
-    start (the queued end: checked, from an earlier frame, with the patch it ends).
-    A rollout blind all the way is FREE only if every sample is near by the square's
-    plane (:meth:`~app.perception.collision.CollisionChecker.near_field_kind`): one
-    that creeps off the axis, near only because its body sphere meets the view's
-    edge, is OUT_OF_VIEW until it reaches a sample that is checked FREE, since the
-    side it moves along was in no frame.
+    through from an earlier frame: they are skipped, not treated as OUT_OF_VIEW, as
+    long as they stay within half a shield (psi_y / 2, psi_z / 2) of the vehicle's
+    position at capture or of the rollout's start (the queued end: checked, from an
+    earlier frame, with the patch it ends). A rollout blind all the way is FREE only
+    if every sample is near by the depth of its square's plane (``NEAR_DEPTH`` of
+    :meth:`~app.perception.collision.CollisionChecker.near_field_kind`): one that
+    creeps off the axis, with samples near only because their body sphere meets the
+    view's edge, is OUT_OF_VIEW unless it reaches a sample that is checked FREE,
+    since the side it moves along may be in no frame.
 
     With a point ``memory`` (:class:`app.perception.memory.PointMemory`), every
     sample, the near field included, is also checked against the returns of recent
