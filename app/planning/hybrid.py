@@ -81,7 +81,8 @@ patches (the streamer brakes and holds).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -308,6 +309,27 @@ class HybridState:
     queued: Trajectory | None = None
 
 
+_STATE_FIELDS = frozenset(f.name for f in fields(HybridState))
+
+
+def _evolve(state: HybridState, **changes: Any) -> HybridState:
+    """``dataclasses.replace`` for :class:`HybridState`, without its per-field cost.
+
+    The planner replaces its state several times a step; ``replace`` re-runs the
+    generated ``__init__`` over all the fields (about 25 us), this copies the
+    instance dictionary (a few us). The fields are those of ``replace`` and an
+    unknown name is refused the same way.
+    """
+    unknown = changes.keys() - _STATE_FIELDS
+    if unknown:
+        raise TypeError(f"HybridState has no field {sorted(unknown)[0]!r}")
+    new = object.__new__(HybridState)
+    d = new.__dict__
+    d.update(state.__dict__)
+    d.update(changes)
+    return new
+
+
 class HybridPlanner:
     """The GOAL/ESCAPE/DONE receding-horizon planner (implements ``Planner``).
 
@@ -443,7 +465,7 @@ class HybridPlanner:
         # progress toward the goal, measured on the vehicle (not the plan)
         dist = float(np.linalg.norm(state.goal.p_W - p_veh))
         if dist <= state.best_distance_m - self.cfg.goal_tolerance_m:
-            state = replace(state, best_distance_m=dist, last_progress_s=now, scans=0)
+            state = _evolve(state, best_distance_m=dist, last_progress_s=now, scans=0)
 
         # where the next patch starts: the queued end, or the vehicle if the queue is
         # empty or already behind us; while a checked stop is flown, its sample a
@@ -451,7 +473,7 @@ class HybridPlanner:
         stop = state.stop
         if stop is not None and not self._ends_queue(stop, queue_end):
             stop = None  # something else was queued after it
-            state = replace(state, stop=None)
+            state = _evolve(state, stop=None)
         from_vehicle = True
         a_veh = np.zeros(3)  # the tilt the vehicle is taken to have: level, unless braking
         a0: NDArray[np.float64] | None
@@ -472,7 +494,7 @@ class HybridPlanner:
             a0 = finite3("queue_end.a_W", queue_end.a_W)
             yaw0 = float(queue_end.yaw_rad)
             if t0 - now > self.cfg.replan_lead_s:
-                state = replace(state, last_ok_s=now)
+                state = _evolve(state, last_ok_s=now)
                 if state.mode is Mode.ESCAPE and self.cfg.escape.exit_when_goal_free and frame is not None:
                     early = self._exit_early(state, now, frame, queue_end, p_veh, float(vehicle_state.yaw_rad), events)
                     if early is not None:
@@ -496,17 +518,17 @@ class HybridPlanner:
                 events.append(routed)
         aim = self._near_climb(self._aim(state), p0, p_veh, float(vehicle_state.yaw_rad))
         if state.mode is Mode.GOAL:
-            state = replace(state, reference_W=aim)
+            state = _evolve(state, reference_W=aim)
 
         # guards on the planned state
         if state.mode is Mode.GOAL and self.at_goal(state.goal, p0, v0):
             events.append(self._switch(now, state, Mode.DONE, x0, state.goal.p_W))
             events.append(GoalReached(now, p0.copy()))
-            done = replace(state, mode=Mode.DONE, outcome=Outcome.SUCCESS, switches=state.switches + 1)
+            done = _evolve(state, mode=Mode.DONE, outcome=Outcome.SUCCESS, switches=state.switches + 1)
             return done, None, tuple(events)
         if state.mode is Mode.ESCAPE and self.at_escape_point(state.reference_W, p0, v0):
             events.append(self._switch(now, state, Mode.GOAL, x0, aim))
-            state = replace(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+            state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
 
         if frame is None:
             events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_FRAME))
@@ -526,7 +548,7 @@ class HybridPlanner:
             if mode is not state.mode:
                 # G(ESCAPE -> GOAL), path form: the way on to the goal is checked FREE
                 events.append(self._switch(now, state, Mode.GOAL, x0, aim))
-                state = replace(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+                state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
         else:
             # the active law's collision decides where to search; else the GOAL one's
             hit = next((i for i in reversed(range(len(plans))) if verdicts[i].state is CollisionState.COLLISION), None)
@@ -549,7 +571,7 @@ class HybridPlanner:
                 if state.mode is Mode.ESCAPE and verdicts[-1].state is CollisionState.COLLISION:
                     # the way to this escape point is blocked: remember it as a dead end
                     memory = memory + ((now, state.reference_W.copy()),)
-                state = replace(state, memory=memory, last_collision_W=q_c.copy())
+                state = _evolve(state, memory=memory, last_collision_W=q_c.copy())
                 found = self._escape(frame, q_c, t0, p0, v0, state, a0)
             if found is None or (found[1] is None and state.mode is Mode.ESCAPE):
                 # no way out found now; in ESCAPE keep the escape point already held
@@ -559,7 +581,7 @@ class HybridPlanner:
             esc, escape_rollout = found
             # G fired (GOAL -> ESCAPE, or ESCAPE -> ESCAPE); R resets the reference
             events.append(self._switch(now, state, Mode.ESCAPE, x0, esc.point_W))
-            state = replace(
+            state = _evolve(
                 state,
                 mode=Mode.ESCAPE,
                 reference_W=esc.point_W.copy(),
@@ -613,7 +635,7 @@ class HybridPlanner:
             return None
         patch = turn_in_place(p0_W, t0_s, self.cfg.t_s_s, yaw0_rad, target, self.yaw_rate_rad_s, _SCAN_SETTLE_S)
         events.append(FaceTurn(now, state.mode, yaw0_rad, float(patch.yaw_rad[-1])))
-        state = replace(state, last_ok_s=now, tail=None, stop=None, queued=None)
+        state = _evolve(state, last_ok_s=now, tail=None, stop=None, queued=None)
         return self._stuck_check(state, now, patch, events)
 
     def _accept(
@@ -626,7 +648,7 @@ class HybridPlanner:
         tail = None
         if keep == self.engine.n_h:
             tail = rollout.patch(len(rollout) - 1, yaw, start=keep)
-        state = replace(
+        state = _evolve(
             state, last_ok_s=now, tail=tail, stop=None, queued=patch, trail_W=_extend_trail(state.trail_W, patch.p_W)
         )
         return self._stuck_check(state, now, patch, events)
@@ -665,7 +687,7 @@ class HybridPlanner:
         if check_rollouts(self.checker, frame, [rollout], state.seen)[0].state is not CollisionState.FREE:
             return None
         events.append(self._switch(now, state, Mode.GOAL, _state_vector(s.p_W, s.v_W), aim))
-        state = replace(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+        state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
         return self._accept(state, now, rollout, yaw0, events)
 
     # ------------------------------------------------------------------ helpers
@@ -714,16 +736,16 @@ class HybridPlanner:
         pts, depth = frame_returns(frame, mcfg.columns, reach)
         if mcfg.enabled:
             seen = state.seen or PointMemory(mcfg.keep_s, mcfg.voxel_m, mcfg.columns, mcfg.max_range_m, mcfg.radius_m)
-            state = replace(state, seen=seen.add_returns(pts[depth <= mcfg.max_range_m], frame.stamp_s))
+            state = _evolve(state, seen=seen.add_returns(pts[depth <= mcfg.max_range_m], frame.stamp_s))
         if not rcfg.enabled:
             return state, None
         smap = state.seen_map or SeenMap(rcfg.cell_m, float(state.goal.z_m), rcfg.band_m)
-        state = replace(state, seen_map=smap.add(pts[depth <= rcfg.max_range_m]))
+        state = _evolve(state, seen_map=smap.add(pts[depth <= rcfg.max_range_m]))
         if state.route_until_m is None:
             return state, None
         if dist_m <= state.route_until_m:
             # far enough past where it was blocked: aim at the goal again
-            state = replace(state, route=None, route_until_m=None, best_route_m=math.inf)
+            state = _evolve(state, route=None, route_until_m=None, best_route_m=math.inf)
             return state, RoutePlanned(now, state.goal.p_W.copy(), dist_m, True)
         route = state.route
         reached = (
@@ -735,16 +757,16 @@ class HybridPlanner:
             return state, None
         before = self._aim(state)
         route = find_route(state.seen_map, p0_W, state.goal.p_W, rcfg)
-        state = replace(state, route=route, route_s=now)
+        state = _evolve(state, route=route, route_s=now)
         if route is None:
             return state, None
         # an event when the aim moves (a new route), not at every look
         moved = float(np.linalg.norm(route.aim_W - before)) > rcfg.cell_m
         tol = self.cfg.goal_tolerance_m
         if route.length_m <= state.best_route_m - tol:
-            state = replace(state, best_route_m=route.length_m, last_progress_s=now, scans=0)
+            state = _evolve(state, best_route_m=route.length_m, last_progress_s=now, scans=0)
         elif route.length_m > state.best_route_m:
-            state = replace(state, best_route_m=route.length_m)
+            state = _evolve(state, best_route_m=route.length_m)
         return state, (RoutePlanned(now, route.aim_W.copy(), route.length_m, route.direct) if moved else None)
 
     def _ends_queue(self, traj: Trajectory, queue_end: TrajectorySample | None) -> bool:
@@ -786,7 +808,7 @@ class HybridPlanner:
         events.append(YawScan(now, state.mode, yaw0_rad, float(patch.yaw_rad[-1])))
         # the turn is the way on: the progress clock restarts at its end (at most three
         # headings per place, reset by progress or a back-out)
-        state = replace(state, last_ok_s=now, tail=None, stop=None, queued=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
+        state = _evolve(state, last_ok_s=now, tail=None, stop=None, queued=None, scans=k + 1, last_progress_s=float(patch.t_s[-1]))
         return state, patch
 
     def _next_scan(
@@ -899,12 +921,12 @@ class HybridPlanner:
         hold where it runs dry.
         """
         tail = state.tail
-        state = replace(state, tail=None)
+        state = _evolve(state, tail=None)
         if tail is not None and abs(float(tail.t_s[0]) - t0_s) < 0.5 * self.cfg.t_s_s and bool(np.any(tail.v_W[0])):
             lim = self.cfg.limits
             stop = stop_along(tail, lim.a_max_m_s2, lim.j_max_m_s3, latest=out_of_view)
             events.append(TailQueued(now, state.mode, len(stop)))
-            return self._stuck_check(replace(state, last_ok_s=now, stop=stop, queued=None), now, stop, events)
+            return self._stuck_check(_evolve(state, last_ok_s=now, stop=stop, queued=None), now, stop, events)
         ecfg = self.cfg.escape
         resting = (
             p0_W is not None
@@ -920,10 +942,10 @@ class HybridPlanner:
             if state.route_until_m is None:
                 # the next step finds the route and checks the way to its aim first; a
                 # scan or back-out now would look toward the goal instead
-                state = replace(state, route_until_m=until, route_s=-math.inf, best_route_m=math.inf)
+                state = _evolve(state, route_until_m=until, route_s=-math.inf, best_route_m=math.inf)
                 return self._stuck_check(state, now, None, events)
             if until < state.route_until_m:
-                state = replace(state, route_until_m=until)
+                state = _evolve(state, route_until_m=until)
         # a turn only from a vehicle that has settled: one still creeping at the stop
         # speed (the autopilot's velocity integrator winds up in flight) drifts on
         # while it turns, toward the obstacle it stopped in front of
@@ -1010,7 +1032,7 @@ class HybridPlanner:
         new_trail = trail[: i_near - int(q[-1]) + 2]
         # going back is the way on: the progress clock restarts from the retrace's end
         # (at most backout_max times, so a pocket cannot be re-entered forever)
-        state = replace(
+        state = _evolve(
             state,
             last_ok_s=now,
             memory=memory,
@@ -1032,7 +1054,7 @@ class HybridPlanner:
         if found is None:
             return state, patch, tuple(events)
         events.append(Stuck(now, found[0], found[1]))
-        return replace(state, outcome=Outcome.STUCK), None, tuple(events)
+        return _evolve(state, outcome=Outcome.STUCK), None, tuple(events)
 
 
 def _state_vector(p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -672,3 +672,21 @@ def test_from_rest_a_way_on_that_leaves_sideways_is_faced_first(
         assert flown is not None and flown.v_W.any() and not any(isinstance(e, FaceTurn) for e in events2)
     else:
         assert patch.v_W.any()
+
+
+def test_the_state_update_is_dataclasses_replace_field_for_field() -> None:
+    from dataclasses import fields
+
+    from app.planning.hybrid import _evolve
+
+    vs = VehicleState(stamp_s=0.0, p_W=np.array([0.0, 0.0, 1.5]), v_W=np.zeros(3))
+    state = _planner().initial_state(vs, GOAL)
+    a = _evolve(state, last_ok_s=3.0, switches=2, route_until_m=1.5)
+    b = replace(state, last_ok_s=3.0, switches=2, route_until_m=1.5)
+    for f in fields(state):
+        assert getattr(a, f.name) is getattr(b, f.name) or getattr(a, f.name) == getattr(b, f.name), f.name
+    assert (state.last_ok_s, state.switches, state.route_until_m) != (3.0, 2, 1.5)  # the original is untouched
+    with pytest.raises(TypeError, match="no field 'last_ok'"):
+        _evolve(state, last_ok=1.0)
+    with pytest.raises(AttributeError):
+        a.switches = 3  # type: ignore[misc]  # still frozen
