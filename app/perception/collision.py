@@ -547,6 +547,10 @@ class CollisionChecker:
         self._cam_params = np.array(
             [c.fx_px, c.fy_px, c.cx_px, c.cy_px, c.min_range_m, c.max_range_m, _REL_EPS, _PX_EPS]
         )
+        # the near field's edges are never less than this (half the level body's: the
+        # camera's mount alone tilting it, the same for every heading)
+        level = _view_edges(camera, shield, np.eye(3))
+        self._near_edge_floor = (_NEAR_TILT_FRACTION * level[0], _NEAR_TILT_FRACTION * level[1])
 
     # ------------------------------------------------------------------ per frame
 
@@ -612,8 +616,8 @@ class CollisionChecker:
         params[P_COVER] = sh.cover_radius_m
         edges = _view_edges(cam, self.shield, frame.R_WB)
         # the near field's edges: a tilt beyond half the level view's counts as half
-        level = _view_edges(cam, self.shield, R_WS)
-        near_edges = (max(edges[0], _NEAR_TILT_FRACTION * level[0]), max(edges[1], _NEAR_TILT_FRACTION * level[1]))
+        lo_h, lo_v = self._near_edge_floor
+        near_edges = (max(edges[0], lo_h), max(edges[1], lo_v))
         prepared = PreparedFrame(
             frame=frame,
             depth_eff_m=d_eff,
