@@ -25,6 +25,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from app.errors import ConfigError
+from app.frames import G_M_S2
 
 __all__ = [
     "CameraConfig",
@@ -216,6 +217,43 @@ class LimitsConfig(_Model):
     # slew limit of the commanded acceleration inside the rollouts (None: none), so a
     # patch asks no faster change of tilt than the autopilot can fly
     j_max_m_s3: PosFloat | None = 4.0
+    # the horizontal thrust a plan may ask: |a + drag_per_s v| <= g tan(tilt_max_deg)
+    # over the horizontal components, for the thrust also holds the vehicle against
+    # its drag. Below PX4's MPC_TILTMAX_AIR (45 deg), to leave its feedback room:
+    # without it a fast plan asks more than the autopilot can fly, and what is flown
+    # is no longer what was checked. None: no budget (a_max alone)
+    tilt_max_deg: Annotated[float, Field(gt=0, lt=90)] | None = 35.0
+    # linear drag per unit mass, 1/s (PX4 SIH: SIH_KDV / SIH_MASS = 1 /s); also the
+    # drag of the loop model whose feed-forward makes the autopilot fly each patch
+    drag_per_s: NonNegFloat = 1.0
+    # how fast the horizontal thrust demand a + drag_per_s v may change,
+    # |d/dt (a + drag v)| <= onset_jerk_m_s3: PX4 SITL follows a change of its
+    # acceleration setpoint at about MPC_JERK_MAX (8 m/s^3), and the drag term adds
+    # drag * |a| to the plan's own jerk; below 8 to leave its feedback room. At the
+    # default a_max and j_max it never binds (j_max + drag a_max = 6). None: no limit
+    onset_jerk_m_s3: PosFloat | None = 6.0
+
+    def thrust_budget_m_s2(self) -> float:
+        """g tan(tilt_max_deg), m/s^2: the horizontal thrust acceleration a plan may ask (inf: none)."""
+        if self.tilt_max_deg is None:
+            return math.inf
+        return G_M_S2 * math.tan(math.radians(self.tilt_max_deg))
+
+    @model_validator(mode="after")
+    def _budget(self) -> "LimitsConfig":
+        budget = self.thrust_budget_m_s2()
+        if self.drag_per_s * self.v_max_m_s >= budget:
+            raise ValueError(
+                f"v_max_m_s: cruising at {self.v_max_m_s:g} m/s against drag_per_s {self.drag_per_s:g} "
+                f"needs {self.drag_per_s * self.v_max_m_s:.2f} m/s^2 of thrust, beyond the "
+                f"{budget:.2f} m/s^2 that tilt_max_deg {self.tilt_max_deg:g} allows"
+            )
+        if self.a_max_m_s2 > budget:
+            raise ValueError(
+                f"a_max_m_s2: {self.a_max_m_s2:g} m/s^2 is beyond the {budget:.2f} m/s^2 "
+                f"that tilt_max_deg {self.tilt_max_deg:g} allows"
+            )
+        return self
 
 
 class EscapeConfig(_Model):

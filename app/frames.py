@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
+    "G_M_S2",
     "rot_x",
     "rot_y",
     "rot_z",
@@ -31,6 +32,8 @@ __all__ = [
     "yaw_flu_to_ned_deg",
     "yaw_ned_deg_to_flu",
 ]
+
+G_M_S2 = 9.80665  # standard gravity (PX4's CONSTANTS_ONE_G), along -z in F_W
 
 
 def rot_x(a: float) -> NDArray[np.float64]:

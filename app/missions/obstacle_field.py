@@ -80,7 +80,8 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
         self.planner = planner if planner is not None else make_planner(
             cfg.planner, CameraModel.from_config(cfg.vehicle.camera), cfg.vehicle.shield
         )
-        self.loop = LoopModel()
+        # PX4's default gains, and the drag the plans were budgeted against
+        self.loop = LoopModel(drag_per_s=cfg.planner.limits.drag_per_s)
 
     def _send(self, traj: Trajectory) -> Trajectory:
         """What is queued for ``traj``: itself, with the feed-forward when compensating."""

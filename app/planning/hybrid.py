@@ -924,7 +924,15 @@ class HybridPlanner:
         state = _evolve(state, tail=None)
         if tail is not None and abs(float(tail.t_s[0]) - t0_s) < 0.5 * self.cfg.t_s_s and bool(np.any(tail.v_W[0])):
             lim = self.cfg.limits
-            stop = stop_along(tail, lim.a_max_m_s2, lim.j_max_m_s3, latest=out_of_view)
+            stop = stop_along(
+                tail,
+                lim.a_max_m_s2,
+                lim.j_max_m_s3,
+                latest=out_of_view,
+                drag_per_s=lim.drag_per_s,
+                onset_jerk_m_s3=lim.onset_jerk_m_s3,
+                budget_m_s2=lim.thrust_budget_m_s2(),
+            )
             events.append(TailQueued(now, state.mode, len(stop)))
             return self._stuck_check(_evolve(state, last_ok_s=now, stop=stop, queued=None), now, stop, events)
         ecfg = self.cfg.escape

@@ -45,11 +45,18 @@ def rollout_kernel(t0, p0, v0, ref, gains, a0, n, limits):  # type: ignore[no-un
     ``gains`` (2, 3): the per-axis position and velocity gains of the block-diagonal
     law. ``a0``: the acceleration the start was reached with, NaN where unknown (the
     first command is then free of the jerk limit). ``limits``: (T, a_max, v_max,
-    v_z_max, j_max), j_max NaN for none. The loop is the one documented in
+    v_z_max, j_max, drag, budget, onset), j_max and onset NaN for none, budget inf
+    for none. The loop
+    is the one documented in
     :meth:`app.planning.patches.RolloutEngine.rollout`. (Few arguments: the call's
     type dispatch costs about a microsecond an argument.)
     """
     T, a_max, v_max, vz_max, j_max = limits[0], limits[1], limits[2], limits[3], limits[4]
+    drag, budget, onset = limits[5], limits[6], limits[7]
+    budget2 = budget * budget
+    onset_on = onset == onset
+    dd_max = onset * T if onset_on else math.inf
+    keep = 1.0 - drag * T
     t = np.empty(n + 1)
     for k in range(n + 1):
         t[k] = t0 + T * float(k)
@@ -94,12 +101,39 @@ def rollout_kernel(t0, p0, v0, ref, gains, a0, n, limits):  # type: ignore[no-un
                     cut = (a_par - cap) / h
                     ax -= cut * vx
                     ay -= cut * vy
+        # the thrust budget: the horizontal thrust acceleration a + drag v the
+        # autopilot must produce stays within budget; scale a toward zero (its
+        # direction kept) to the budget's edge, or, where even a = 0 is beyond it
+        # (a start faster than the budget holds), project a + drag v onto the edge
+        bx = ax + drag * vx
+        by = ay + drag * vy
+        if bx * bx + by * by > budget2:
+            qa = ax * ax + ay * ay
+            qb = drag * (ax * vx + ay * vy)
+            qc = drag * drag * (vx * vx + vy * vy) - budget2
+            if qc < 0.0:
+                s = (-qb + math.sqrt(qb * qb - qa * qc)) / qa
+                ax *= s
+                ay *= s
+            else:
+                s = budget / math.sqrt(bx * bx + by * by)
+                ax = bx * s - drag * vx
+                ay = by * s - drag * vy
         if pax == pax:  # a previous command is known: slew at j_max
             dx, dy, dz = ax - pax, ay - pay, az - paz
             d2 = dx * dx + dy * dy + dz * dz
             if d2 > da_max * da_max:
                 s = da_max / math.sqrt(d2)
                 ax, ay, az = pax + dx * s, pay + dy * s, paz + dz * s
+            if onset_on:
+                # the thrust demand's change, (a - a_prev) + drag a_prev T, within
+                # onset T: a in the disc of radius onset T about a_prev (1 - drag T)
+                cx, cy = pax * keep, pay * keep
+                dx, dy = ax - cx, ay - cy
+                d2 = dx * dx + dy * dy
+                if d2 > dd_max * dd_max:
+                    s = dd_max / math.sqrt(d2)
+                    ax, ay = cx + dx * s, cy + dy * s
         nvx = vx + ax * T
         nvy = vy + ay * T
         nvz = vz + az * T

@@ -15,7 +15,13 @@ one, so the acceleration limit still holds). With a jerk limit ``j_max`` the com
 also changes by at most ``j_max T`` a step, from the queued end's acceleration on,
 and its horizontal part along the velocity tapers to zero as the speed nears
 ``v_max``: PX4 tilts the vehicle at a finite rate, and a plan that asks a step of
-tilt is flown late, off the path that was checked. Every sample keeps time, position,
+tilt is flown late, off the path that was checked. A thrust budget bounds what the
+horizontal thrust must give, ``|a_h + D v_h| <= g tan(tilt_max)`` with D the
+vehicle's linear drag: at speed the drag takes most of the tilt, and a plan that
+accelerates hard at 5 m/s asks more than PX4's tilt limit, so the vehicle falls
+behind it, its velocity integrator winds up, and it overshoots what was checked
+(the command is scaled down along its direction to the budget's edge; braking,
+which the drag helps, is rarely cut). Every sample keeps time, position,
 velocity and the acceleration applied from it, consistent with the ZOH update
 ``p' = p + v T + a T^2 / 2``, ``v' = v + a T``: the streamer sends all three.
 
@@ -130,7 +136,10 @@ class RolloutEngine:
         }
         lim = self.limits
         j_max = math.nan if lim.j_max_m_s3 is None else lim.j_max_m_s3
-        self._limits = np.array([self.t_s_s, lim.a_max_m_s2, lim.v_max_m_s, lim.v_z_max_m_s, j_max])
+        onset = math.nan if lim.onset_jerk_m_s3 is None else lim.onset_jerk_m_s3
+        self._limits = np.array(
+            [self.t_s_s, lim.a_max_m_s2, lim.v_max_m_s, lim.v_z_max_m_s, j_max, lim.drag_per_s, lim.thrust_budget_m_s2(), onset]
+        )
 
     def law(self, mode: LawMode) -> LqrLaw:
         return self.design.law(mode)
@@ -456,12 +465,17 @@ def untangle(path_W: ArrayLike, radius_m: float) -> NDArray[np.intp]:
     return np.array(keep, dtype=np.intp)
 
 
-def _s_curve(v0: float, a0: float, t_s_s: float, a_lim: float, j: float) -> tuple[list[float], list[float], list[float]]:
+def _s_curve(
+    v0: float, a0: float, t_s_s: float, a_lim: float, j: float, drag: float = 0.0, onset: float = math.inf
+) -> tuple[list[float], list[float], list[float]]:
     """Arc lengths, speeds and accelerations (each the one applied from its sample) of a stop.
 
     An S-curve from speed ``v0`` and along-path acceleration ``a0``: the deceleration
     ramps up at ``j``, holds at ``a_lim`` and eases off at ``j`` so that it reaches
-    zero with the speed (no step of tilt at the end either).
+    zero with the speed (no step of tilt at the end either). While it ramps up, the
+    thrust demand ``a + drag v`` changes by ``j + drag |a|`` a second, kept within
+    ``onset`` (the autopilot's, see :class:`app.config.LimitsConfig`): the ramp slows
+    as the deceleration grows, and stops where ``drag |a|`` reaches ``onset``.
     """
     T = t_s_s
     s, v, a = 0.0, v0, min(max(a0, -a_lim), a_lim)
@@ -472,11 +486,14 @@ def _s_curve(v0: float, a0: float, t_s_s: float, a_lim: float, j: float) -> tupl
         if a < 0.0 and v <= a * a / (2.0 * j) + 1e-12:
             a = min(0.0, a + j * T)  # ease off
         else:
-            a = max(-a_lim, a - j * T)
-        if v + a * T <= 0.0:
-            a = -v / T  # the last step lands at rest
+            ramp = j if a >= 0.0 else min(j, onset + drag * a)  # a < 0: j + drag |a| <= onset
+            if ramp > 0.0:
+                a = max(-a_lim, a - ramp * T)
+        landing = v + a * T <= 1e-9
+        if landing:
+            a = -v / T  # the last step lands at rest (exactly: v + a T may round above 0)
         s += v * T + 0.5 * a * T * T
-        v = max(0.0, v + a * T)
+        v = 0.0 if landing else v + a * T
         ss.append(s)
         vs.append(v)
         applied.append(a)
@@ -489,6 +506,9 @@ def stop_along(
     j_max_m_s3: float | None = None,
     max_boost: float = 3.0,
     latest: bool = False,
+    drag_per_s: float = 0.0,
+    onset_jerk_m_s3: float | None = None,
+    budget_m_s2: float = math.inf,
 ) -> Trajectory:
     """Brake to rest along a checked path: the safe end of a plan that found no successor.
 
@@ -502,7 +522,11 @@ def stop_along(
     as it is, up to its last sample from which such a stop still ends on it; else the
     stop starts at once. A path too short to stop on is stopped on harder (both limits
     scaled), up to ``max_boost`` times; past that the stop runs on along the path's
-    last direction (the only part not checked).
+    last direction (the only part not checked). The stop asks no more of the
+    autopilot than it can fly: its deceleration stays within ``budget_m_s2``, however
+    boosted, and its ramp keeps the thrust demand's rate within ``onset_jerk_m_s3``
+    (see :func:`_s_curve`): a harder stop is not flown but overrun, past the
+    positions that were checked.
 
     Parameters
     ----------
@@ -516,6 +540,12 @@ def stop_along(
         Largest multiple of ``a_max`` used to stop within the path (>= 1).
     latest : bool
         Fly the path as it is before braking, as long as the stop still fits.
+    drag_per_s : float
+        The vehicle's linear drag per unit mass, 1/s.
+    onset_jerk_m_s3 : float, optional
+        Largest rate of the thrust demand ``a + drag v``, m/s^3 (None: none).
+    budget_m_s2 : float
+        Largest deceleration, m/s^2, whatever the boost.
 
     Returns
     -------
@@ -527,8 +557,11 @@ def stop_along(
         raise PlanningError(f"stop_along needs a path of at least 2 samples, got {len(path)}")
     if not (a_max_m_s2 > 0 and max_boost >= 1.0) or (j_max_m_s3 is not None and not j_max_m_s3 > 0):
         raise PlanningError("stop_along needs a_max > 0, j_max > 0 (or None) and max_boost >= 1")
+    if not (drag_per_s >= 0 and budget_m_s2 > 0) or (onset_jerk_m_s3 is not None and not onset_jerk_m_s3 > 0):
+        raise PlanningError("stop_along needs drag_per_s >= 0, budget_m_s2 > 0 and onset_jerk_m_s3 > 0 (or None)")
     T = float(path.t_s[1] - path.t_s[0])
     j = math.inf if j_max_m_s3 is None else float(j_max_m_s3)
+    shape = (float(drag_per_s), math.inf if onset_jerk_m_s3 is None else float(onset_jerk_m_s3), float(budget_m_s2))
 
     def fits(k: int) -> bool:
         """A stop from sample k at a_max ends on the rest of the path."""
@@ -536,7 +569,7 @@ def stop_along(
         if geo is None:
             return True
         u, s_cum, _ = geo
-        ss, _, _ = _s_curve(max(0.0, float(path.v_W[k] @ u[0])), float(path.a_W[k] @ u[0]), T, a_max_m_s2, j)
+        ss, _, _ = _s_curve(max(0.0, float(path.v_W[k] @ u[0])), float(path.a_W[k] @ u[0]), T, a_max_m_s2, j, *shape[:2])
         return not ss or ss[-1] <= float(s_cum[-1])
 
     if latest and len(path) > 2:
@@ -548,11 +581,13 @@ def stop_along(
             else:
                 hi = mid - 1
         if best > 0:
-            return Trajectory.concat([path.slice(1, best + 1), _stop_from(path.slice(best), T, a_max_m_s2, j, max_boost)])
-    return _stop_from(path, T, a_max_m_s2, j, max_boost)
+            return Trajectory.concat([path.slice(1, best + 1), _stop_from(path.slice(best), T, a_max_m_s2, j, max_boost, shape)])
+    return _stop_from(path, T, a_max_m_s2, j, max_boost, shape)
 
 
-def _stop_from(path: Trajectory, T: float, a_max_m_s2: float, j: float, max_boost: float) -> Trajectory:
+def _stop_from(
+    path: Trajectory, T: float, a_max_m_s2: float, j: float, max_boost: float, shape: tuple[float, float, float]
+) -> Trajectory:
     """:func:`stop_along` starting at once from ``path``'s sample 0."""
     P = np.asarray(path.p_W, dtype=float)
     t0 = float(path.t_s[0])
@@ -563,11 +598,12 @@ def _stop_from(path: Trajectory, T: float, a_max_m_s2: float, j: float, max_boos
     length = float(s_cum[-1])
     v0 = max(0.0, float(path.v_W[0] @ u[0]))
     a0 = float(path.a_W[0] @ u[0])
+    drag, onset, budget = shape
     boost = 1.0
-    ss, vs, as_ = _s_curve(v0, a0, T, a_max_m_s2, j)
-    while ss and ss[-1] > length and boost < max_boost:
+    ss, vs, as_ = _s_curve(v0, a0, T, a_max_m_s2, j, drag, onset)
+    while ss and ss[-1] > length and boost < max_boost and boost * a_max_m_s2 < budget:
         boost = min(max_boost, boost * 1.25)
-        ss, vs, as_ = _s_curve(v0, a0, T, boost * a_max_m_s2, boost * j)
+        ss, vs, as_ = _s_curve(v0, a0, T, min(boost * a_max_m_s2, budget), boost * j, drag, onset)
     if not ss:
         ss, vs, as_ = [0.0], [0.0], [0.0]
     s_arr = np.asarray(ss)

@@ -43,10 +43,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from app.errors import ConfigError, SetpointError
+from app.frames import G_M_S2
 
 __all__ = ["G_M_S2", "Setpoint", "Px4Params", "Px4Controller", "ControlOutput"]
 
-G_M_S2 = 9.80665  # PX4's CONSTANTS_ONE_G
 
 _NAN3 = (math.nan, math.nan, math.nan)
 

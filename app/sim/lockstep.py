@@ -517,7 +517,7 @@ def fly_lockstep(
     frames = 0
     rendered = 0
     outcome = FlightOutcome.TIMEOUT
-    loop = LoopModel()
+    loop = LoopModel(drag_per_s=mission.planner.limits.drag_per_s)
     track_sq = 0.0
     track_n = 0
     track_max = 0.0

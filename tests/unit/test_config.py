@@ -42,6 +42,18 @@ def test_camera_default_is_a_90_degree_640x360_stream() -> None:
         ("mission: obstacle_field\nplanner:\n  t_h_s: 0.5\n  t_safety_s: 0.6\n", 4, "planner.t_safety_s", "must be < t_h_s"),
         ("mission: obstacle_field\nplanner:\n  t_h_s: 1.5\n  foo: 1\n", 4, "planner.foo", "unknown key"),
         ("mission: obstacle_field\ngoal_x_m: -3\n", 2, "goal_x_m", "must be ahead"),
+        (
+            "mission: obstacle_field\nplanner:\n  limits:\n    v_max_m_s: 8.0\n",
+            4,
+            "planner.limits.v_max_m_s",
+            "cruising at 8 m/s against drag_per_s 1 needs 8.00 m/s^2 of thrust",
+        ),
+        (
+            "mission: obstacle_field\nplanner:\n  limits:\n    a_max_m_s2: 8.0\n    tilt_max_deg: 30\n",
+            4,
+            "planner.limits.a_max_m_s2",
+            "beyond the 5.66 m/s^2 that tilt_max_deg 30 allows",
+        ),
         ("mission: figure_eight\nvehicle:\n  camera:\n    width_px: -3\n", 4, "vehicle.camera.width_px", "greater than or equal"),
         ("mission: square_gates\ngates:\n  - center_W_m: [1, 2, x]\n", 3, "gates[0].center_W_m[2]", "valid number"),
         ("mission: figure_eight\nperiod_s: .nan\n", 2, "period_s", ""),

@@ -406,7 +406,7 @@ def test_the_commanded_acceleration_slews_at_the_jerk_limit_from_the_queued_one(
     assert np.all(steps[:60] <= j_max * T + 1e-9)
     assert steps.max() <= 1.2 * j_max * T
     # the LQR alone would jump to the acceleration limit at once
-    free = RolloutEngine(PlannerConfig(limits=LimitsConfig(j_max_m_s3=None)), design(CFG))
+    free = RolloutEngine(PlannerConfig(limits=LimitsConfig(j_max_m_s3=None, onset_jerk_m_s3=None)), design(CFG))
     r_free = free.rollout(LawMode.ESCAPE, 0.0, (0, 0, 1.5), (1.0, 0.5, 0), (1.0, -3.0, 1.5), a0_W=a0)
     assert np.linalg.norm(r_free.a_W[0] - a0) > 10 * j_max * T
 
@@ -423,6 +423,68 @@ def test_a_queued_acceleration_must_be_finite() -> None:
 
     with pytest.raises(PlanningError, match="a0_W"):
         ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5), a0_W=(np.nan, 0, 0))
+
+
+# a fast plan: the sweep's limits at 6 m/s (a_max scaled to its cap)
+FAST = LimitsConfig(v_max_m_s=6.0, a_max_m_s2=5.0)
+FAST_ENGINE = RolloutEngine(PlannerConfig(limits=FAST), design(CFG))
+
+
+def _demand(r, drag: float) -> np.ndarray:
+    """The horizontal thrust demand a + drag v of each sample (N, 2), m/s^2."""
+    return r.a_W[:, :2] + drag * r.v_W[:, :2]
+
+
+@pytest.mark.parametrize("v0", [(0.0, 0.0, 0.0), (4.0, 0.0, 0.0), (5.5, 1.0, 0.0)])
+def test_a_fast_rollout_asks_no_more_thrust_than_the_tilt_budget(v0) -> None:
+    budget = FAST.thrust_budget_m_s2()
+    assert budget == pytest.approx(9.80665 * math.tan(math.radians(35.0)))
+    r = FAST_ENGINE.rollout(LawMode.ESCAPE, 0.0, (0, 0, 1.5), v0, (40.0, 5.0, 1.5), n_steps=300)
+    assert np.all(np.linalg.norm(_demand(r, FAST.drag_per_s), axis=1) <= budget + 1e-9)
+    assert np.hypot(*r.v_W[-1, :2]) > 5.5  # it still gets to speed
+    # with no jerk limit (whose taper near v_max also eases the demand) the budget
+    # alone holds it; without the budget the plan accelerates on at a_max into the drag
+    for tilt, holds in ((35.0, True), (None, False)):
+        lim = FAST.model_copy(update={"j_max_m_s3": None, "onset_jerk_m_s3": None, "tilt_max_deg": tilt})
+        eng = RolloutEngine(PlannerConfig(limits=lim), design(CFG))
+        r = eng.rollout(LawMode.ESCAPE, 0.0, (0, 0, 1.5), v0, (40.0, 5.0, 1.5), n_steps=300)
+        peak = float(np.max(np.linalg.norm(_demand(r, FAST.drag_per_s), axis=1)))
+        assert (peak <= budget + 1e-9) if holds else (peak > budget + 2.0)
+
+
+def test_a_start_faster_than_the_budget_holds_is_brought_within_it() -> None:
+    # 7.5 m/s against 1 /s of drag needs more than the 6.87 m/s^2 budget even unaccelerated
+    r = FAST_ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (7.5, 0, 0), (40.0, 0, 1.5), a0_W=None)
+    d = np.linalg.norm(_demand(r, FAST.drag_per_s), axis=1)
+    assert d[0] <= FAST.thrust_budget_m_s2() + 1e-9
+    assert r.v_W[-1, 0] < 6.0 + 1e-9
+
+
+def test_the_thrust_demand_changes_no_faster_than_the_onset_limit() -> None:
+    T = CFG.t_s_s
+    onset = FAST.onset_jerk_m_s3
+    r = FAST_ENGINE.rollout(LawMode.ESCAPE, 0.0, (0, 0, 1.5), (0, 0, 0), (40.0, 5.0, 1.5), n_steps=300, a0_W=(0, 0, 0))
+    # the demand's change a step: (a_k - a_k-1) + drag (v_k - v_k-1); before the speed
+    # limit's projection, which only ever takes acceleration away
+    rate = np.linalg.norm(np.diff(_demand(r, FAST.drag_per_s), axis=0), axis=1) / T
+    below = np.hypot(r.v_W[1:, 0], r.v_W[1:, 1]) < FAST.v_max_m_s - 0.05
+    assert np.all(rate[below] <= onset + 1e-6)
+    assert np.max(rate[below]) > 0.9 * onset  # and the limit is what paces it
+    loose = RolloutEngine(PlannerConfig(limits=FAST.model_copy(update={"onset_jerk_m_s3": None})), design(CFG))
+    r_loose = loose.rollout(LawMode.ESCAPE, 0.0, (0, 0, 1.5), (0, 0, 0), (40.0, 5.0, 1.5), n_steps=300, a0_W=(0, 0, 0))
+    rate_loose = np.linalg.norm(np.diff(_demand(r_loose, FAST.drag_per_s), axis=0), axis=1) / T
+    assert np.max(rate_loose) > onset + 1.0
+
+
+def test_at_the_default_limits_neither_budget_binds() -> None:
+    loose = CFG.limits.model_copy(update={"tilt_max_deg": None, "onset_jerk_m_s3": None})
+    plain = RolloutEngine(PlannerConfig(limits=loose), design(CFG))
+    for p0, v0, ref in START:
+        for mode in LawMode:
+            a = ENGINE.rollout(mode, 0.0, p0, v0, ref, n_steps=200, a0_W=(0, 0, 0))
+            b = plain.rollout(mode, 0.0, p0, v0, ref, n_steps=200, a0_W=(0, 0, 0))
+            np.testing.assert_array_equal(a.p_W, b.p_W)
+            np.testing.assert_array_equal(a.a_W, b.a_W)
 
 
 # --------------------------------------------------------------------------- stop_along
@@ -501,6 +563,42 @@ def test_a_stop_from_rest_is_one_sample_at_rest() -> None:
     st = stop_along(path, 2.0, 4.0)
     assert len(st) == 1 and np.all(st.v_W == 0.0)
     np.testing.assert_allclose(st.p_W[0], path.p_W[0])
+
+
+def test_a_fast_stop_ramps_its_deceleration_within_the_onset_limit() -> None:
+    T = CFG.t_s_s
+    path = _path(speed=5.0, n=200, curve=0.0)
+    shape = {"drag_per_s": 1.0, "onset_jerk_m_s3": 6.0, "budget_m_s2": 6.87}
+    st = stop_along(path, 5.0, 4.0, **shape)
+    speed = np.linalg.norm(st.v_W, axis=1)
+    a_along = st.a_W[:, 0]
+    demand = a_along + 1.0 * speed  # along x: a + drag v
+    rate = np.abs(np.diff(demand[:-2])) / T  # (the last steps land at rest)
+    assert np.all(rate <= 6.0 + 1e-6)
+    assert np.max(np.abs(np.diff(a_along[:-1]))) / T > 3.0  # it does ramp
+    assert np.all(st.v_W[-1] == 0.0) and st.p_W[-1, 0] <= path.p_W[-1, 0] + 1e-9
+    # the plain S-curve ramps at j_max whatever the drag adds
+    plain = stop_along(path, 5.0, 4.0)
+    plain_demand = plain.a_W[:, 0] + np.linalg.norm(plain.v_W, axis=1)
+    assert np.max(np.abs(np.diff(plain_demand[:-2]))) / T > 6.0 + 1.0
+
+
+def test_a_boosted_stop_decelerates_no_harder_than_the_budget() -> None:
+    path = _path(speed=3.0, n=16, curve=0.0)  # 0.45 m: far too short to stop on
+    st = stop_along(path, 3.0, 4.0, max_boost=3.0, budget_m_s2=4.0)
+    assert np.max(np.abs(st.a_W[:, 0])) <= 4.0 + 1e-9
+    assert np.all(st.v_W[-1] == 0.0)
+    assert st.p_W[-1, 0] > path.p_W[-1, 0]  # overrun, in the plan: not hidden by a harder stop
+    hard = stop_along(path, 3.0, 4.0, max_boost=3.0)
+    assert np.max(np.abs(hard.a_W[:, 0])) > 5.0
+
+
+@pytest.mark.parametrize(
+    "kw", [{"drag_per_s": -0.1}, {"onset_jerk_m_s3": 0.0}, {"budget_m_s2": 0.0}, {"budget_m_s2": math.nan}]
+)
+def test_stop_along_refuses_a_bad_autopilot_shape(kw) -> None:
+    with pytest.raises(PlanningError, match="drag_per_s"):
+        stop_along(_path(), 2.0, 4.0, **kw)
 
 
 @pytest.mark.parametrize("kw", [{"a_max_m_s2": 0.0}, {"j_max_m_s3": -1.0}, {"max_boost": 0.5}])

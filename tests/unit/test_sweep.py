@@ -31,8 +31,9 @@ from app.eval.sweep import (
     vary_mission,
 )
 from app.perception.camera import CameraModel
-from app.sim.lockstep import LazyDepthFrame
+from app.sim.lockstep import FlightOutcome, LazyDepthFrame, fly_lockstep
 
+ROOT = Path(__file__).resolve().parents[2]
 # wall-clock keys of a record: everything else is a function of the run's spec
 TIMING_KEYS = {"wall_time_s", "realtime_factor", "plan_time_mean_ms", "plan_time_p99_ms", "plan_time_max_ms"}
 
@@ -127,6 +128,23 @@ def test_speed_sets_v_max_and_scales_a_max_up_to_the_cap(tiny):
     assert m.planner.limits.a_max_m_s2 == pytest.approx(lim.a_max_m_s2 * 3.0 / lim.v_max_m_s)
     m, _, _ = vary_mission(tiny, "hybrid", 0, v_max_m_s=6.0)
     assert m.planner.limits.a_max_m_s2 == pytest.approx(A_MAX_CAP_M_S2)
+
+
+def test_a_speed_the_thrust_budget_cannot_hold_is_a_usage_error(tiny):
+    # 7 m/s against 1 /s of drag needs 7 m/s^2 of thrust, beyond g tan(35 deg) = 6.87
+    with pytest.raises(UsageError, match="v_max_m_s: cruising at 7 m/s"):
+        vary_mission(tiny, "hybrid", 0, v_max_m_s=7.0)
+
+
+def test_a_fast_flight_flies_the_plan_that_was_checked():
+    # the default field at 6 m/s, world seed 1: the plan accelerated into the drag and
+    # stopped harder than the autopilot can follow (1.9 m behind, then 2.0 m past a
+    # checked stop's end); budgeted, the vehicle keeps within a few decimetres of it
+    mission = load_mission(ROOT / "missions" / "obstacle_field.yaml")
+    m, noise_seed, _ = vary_mission(mission, "hybrid", 1, v_max_m_s=6.0)
+    res = fly_lockstep(m, camera_scale=0.5, seed=noise_seed)
+    assert res.outcome is FlightOutcome.SUCCESS and res.collisions == 0
+    assert res.tracking_max_m < 0.8
 
 
 def test_mission_without_random_fields_varies_only_the_noise(tiny):
