@@ -49,14 +49,24 @@ def lyapunov_matrix(A_cl: NDArray[np.float64], Q: NDArray[np.float64]) -> NDArra
     A_cl : (n, n) ndarray
         Discrete closed loop; must be Schur stable for P to be positive definite.
     Q : (n, n) ndarray
-        Symmetric positive definite weight.
+        Symmetric positive definite weight; symmetric to rounding is enough (a sum
+        such as ``Q + K^T R K`` is symmetric only to the last bits, and
+        python-control from 0.10.2 refuses such a Q).
 
     Returns
     -------
     P : (n, n) ndarray
+
+    Raises
+    ------
+    ValueError
+        ``Q`` is not symmetric.
     """
+    Q = np.asarray(Q, dtype=float)
+    if Q.ndim != 2 or Q.shape[0] != Q.shape[1] or not np.allclose(Q, Q.T, rtol=1e-9, atol=1e-12 * np.max(np.abs(Q))):
+        raise ValueError(f"Q must be a symmetric square matrix, got shape {Q.shape}")
     # control.dlyap(A, Q) solves A X A^T - X + Q = 0, hence the transpose
-    P = np.asarray(control.dlyap(A_cl.T, Q), dtype=float)
+    P = np.asarray(control.dlyap(A_cl.T, 0.5 * (Q + Q.T)), dtype=float)
     return 0.5 * (P + P.T)
 
 

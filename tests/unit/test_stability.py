@@ -34,6 +34,14 @@ def test_lyapunov_with_the_lqr_stage_cost_is_the_riccati_solution() -> None:
         np.testing.assert_allclose(P, S, rtol=1e-6, atol=1e-8 * np.max(np.abs(S)))
 
 
+def test_lyapunov_matrix_refuses_a_q_that_is_not_symmetric() -> None:
+    law = design(PlannerConfig()).goal
+    Q = law.Q.copy()
+    Q[0, 1] = 0.5
+    with pytest.raises(ValueError, match="symmetric"):
+        lyapunov_matrix(law.A_cl, Q)
+
+
 def test_analyze_reports_gains_spectra_and_eigenvalues_for_the_configured_t_s() -> None:
     out = analyze(PlannerConfig())
     json.dumps(out)  # JSON-ready
