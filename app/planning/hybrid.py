@@ -105,6 +105,7 @@ from app.planning.patches import (
     follow_yaw,
     retrace,
     stop_along,
+    stop_fits,
     turn_in_place,
     untangle,
 )
@@ -643,10 +644,13 @@ class HybridPlanner:
     ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
         """Queue the kept part of the admissible ``rollout`` (its checked tail held for a stop)."""
         keep = self._keep(state, rollout)
+        held = keep == self.engine.n_h  # a full T_h: its checked tail is held for a stop
+        if held:
+            keep = self._stoppable(rollout, keep)
         yaw = self._yaw(rollout, yaw0_rad)
         patch = rollout.patch(keep, yaw)
         tail = None
-        if keep == self.engine.n_h:
+        if held:
             tail = rollout.patch(len(rollout) - 1, yaw, start=keep)
         state = _evolve(
             state, last_ok_s=now, tail=tail, stop=None, queued=patch, trail_W=_extend_trail(state.trail_W, patch.p_W)
@@ -878,6 +882,29 @@ class HybridPlanner:
                 if verdict.state is CollisionState.FREE:
                     return result(int(k)), rollout
         return result(int(free[0])), None
+
+    def _stoppable(self, rollout: Rollout, keep: int) -> int:
+        """``keep`` cut back to the last sample from which a stop ends on the rest of the rollout.
+
+        The stop is the hardest :func:`stop_along` may fly (:func:`stop_fits`), within
+        what the autopilot can (:class:`app.config.LimitsConfig`'s thrust budget and
+        onset). A patch accelerating hard at speed may otherwise end where braking
+        takes longer than the checked tail, and a later discard would stop it past
+        what was checked.
+        When no sample qualifies (a rollout slowing into its reference on a short
+        path), the whole ``keep`` stays.
+        """
+        lim = self.cfg.limits
+        if stop_fits(rollout, lim, keep):
+            return keep
+        lo, hi, best = 1, keep - 1, keep
+        while lo <= hi:  # the stop grows and the rest shrinks along the rollout
+            mid = (lo + hi) // 2
+            if stop_fits(rollout, lim, mid):
+                best, lo = mid, mid + 1
+            else:
+                hi = mid - 1
+        return best
 
     def _keep(self, state: HybridState, rollout: Rollout) -> int:
         """Samples of the rollout to keep: T_h, cut at the first exit-guard sample."""

@@ -57,6 +57,7 @@ __all__ = [
     "horizon_steps",
     "retrace",
     "stop_along",
+    "stop_fits",
     "turn_in_place",
     "untangle",
 ]
@@ -306,6 +307,8 @@ def check_rollouts(
 
 
 _NO_DISTANCES = np.empty(0)
+# how many times harder than a_max and j_max a stop may brake to end on its path
+STOP_MAX_BOOST = 3.0
 
 
 def _polyline(P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.intp]] | None:
@@ -471,11 +474,13 @@ def _s_curve(
     """Arc lengths, speeds and accelerations (each the one applied from its sample) of a stop.
 
     An S-curve from speed ``v0`` and along-path acceleration ``a0``: the deceleration
-    ramps up at ``j``, holds at ``a_lim`` and eases off at ``j`` so that it reaches
-    zero with the speed (no step of tilt at the end either). While it ramps up, the
-    thrust demand ``a + drag v`` changes by ``j + drag |a|`` a second, kept within
-    ``onset`` (the autopilot's, see :class:`app.config.LimitsConfig`): the ramp slows
-    as the deceleration grows, and stops where ``drag |a|`` reaches ``onset``.
+    ramps up, holds at ``a_lim`` and eases off at ``j`` so that it reaches zero with
+    the speed (no step of tilt at the end either). It ramps up at ``j``, but no
+    faster than the autopilot follows (its ``onset``, :class:`app.config.LimitsConfig`):
+    at most ``onset`` while the acceleration is still forward, then at most
+    ``onset - drag |a|``, since holding a deceleration ``|a|`` against a falling drag
+    already takes ``drag |a|`` of the rate at which the thrust demand ``a + drag v``
+    may change.
     """
     T = t_s_s
     s, v, a = 0.0, v0, min(max(a0, -a_lim), a_lim)
@@ -486,7 +491,9 @@ def _s_curve(
         if a < 0.0 and v <= a * a / (2.0 * j) + 1e-12:
             a = min(0.0, a + j * T)  # ease off
         else:
-            ramp = j if a >= 0.0 else min(j, onset + drag * a)  # a < 0: j + drag |a| <= onset
+            # no faster than the autopilot follows: once braking, the thrust demand
+            # a + drag v changes by ramp + drag |a|, within onset
+            ramp = min(j, onset + drag * min(a, 0.0))
             if ramp > 0.0:
                 a = max(-a_lim, a - ramp * T)
         landing = v + a * T <= 1e-9
@@ -504,7 +511,7 @@ def stop_along(
     path: Trajectory,
     a_max_m_s2: float,
     j_max_m_s3: float | None = None,
-    max_boost: float = 3.0,
+    max_boost: float = STOP_MAX_BOOST,
     latest: bool = False,
     drag_per_s: float = 0.0,
     onset_jerk_m_s3: float | None = None,
@@ -523,10 +530,9 @@ def stop_along(
     stop starts at once. A path too short to stop on is stopped on harder (both limits
     scaled), up to ``max_boost`` times; past that the stop runs on along the path's
     last direction (the only part not checked). The stop asks no more of the
-    autopilot than it can fly: its deceleration stays within ``budget_m_s2``, however
-    boosted, and its ramp keeps the thrust demand's rate within ``onset_jerk_m_s3``
-    (see :func:`_s_curve`): a harder stop is not flown but overrun, past the
-    positions that were checked.
+    autopilot than it can fly, however boosted: its deceleration stays within
+    ``budget_m_s2`` and its ramp within ``onset_jerk_m_s3`` (see :func:`_s_curve`); a
+    harder stop would not be flown but overrun, past the positions that were checked.
 
     Parameters
     ----------
@@ -565,12 +571,7 @@ def stop_along(
 
     def fits(k: int) -> bool:
         """A stop from sample k at a_max ends on the rest of the path."""
-        geo = _polyline(np.asarray(path.p_W[k:], dtype=float))
-        if geo is None:
-            return True
-        u, s_cum, _ = geo
-        ss, _, _ = _s_curve(max(0.0, float(path.v_W[k] @ u[0])), float(path.a_W[k] @ u[0]), T, a_max_m_s2, j, *shape[:2])
-        return not ss or ss[-1] <= float(s_cum[-1])
+        return _fits(path.p_W[k:], path.v_W[k], path.a_W[k], T, a_max_m_s2, j, shape[0], shape[1])
 
     if latest and len(path) > 2:
         lo, hi, best = 1, len(path) - 2, 0
@@ -583,6 +584,45 @@ def stop_along(
         if best > 0:
             return Trajectory.concat([path.slice(1, best + 1), _stop_from(path.slice(best), T, a_max_m_s2, j, max_boost, shape)])
     return _stop_from(path, T, a_max_m_s2, j, max_boost, shape)
+
+
+def _fits(
+    P: NDArray[np.float64],
+    v0_W: NDArray[np.float64],
+    a0_W: NDArray[np.float64],
+    T: float,
+    a_max: float,
+    j: float,
+    drag: float,
+    onset: float,
+) -> bool:
+    """Whether the S-curve stop (``a_max``, ``j``) from (v0, a0) at ``P[0]`` ends on the polyline ``P``."""
+    geo = _polyline(np.asarray(P, dtype=float))
+    if geo is None:
+        return True
+    u, s_cum, _ = geo
+    ss, _, _ = _s_curve(max(0.0, float(v0_W @ u[0])), float(a0_W @ u[0]), T, a_max, j, drag, onset)
+    return not ss or ss[-1] <= float(s_cum[-1])
+
+
+def stop_fits(path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, max_boost: float = STOP_MAX_BOOST) -> bool:
+    """Whether :func:`stop_along` at ``limits`` from ``path``'s sample ``start`` ends on the rest of it.
+
+    That is, whether the hardest stop it may fly (boosted ``max_boost`` times, within
+    the autopilot's thrust budget and onset) ends there. A plan must never commit to
+    a state from which it cannot stop on positions that were checked: the planner
+    keeps of each rollout no more than the samples from whose last this holds (the
+    rest is the checked tail the stop is flown on).
+    """
+    if not 0 <= start < len(path):
+        raise PlanningError(f"stop_fits: start {start} outside the path (0..{len(path) - 1})")
+    if start == len(path) - 1:
+        return not bool(np.any(path.v_W[start]))
+    T = float(path.t_s[1] - path.t_s[0])
+    j = math.inf if limits.j_max_m_s3 is None else max_boost * float(limits.j_max_m_s3)
+    onset = math.inf if limits.onset_jerk_m_s3 is None else float(limits.onset_jerk_m_s3)
+    a_lim = min(max_boost * limits.a_max_m_s2, limits.thrust_budget_m_s2())
+    return _fits(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j, limits.drag_per_s, onset)
 
 
 def _stop_from(
@@ -601,7 +641,7 @@ def _stop_from(
     drag, onset, budget = shape
     boost = 1.0
     ss, vs, as_ = _s_curve(v0, a0, T, a_max_m_s2, j, drag, onset)
-    while ss and ss[-1] > length and boost < max_boost and boost * a_max_m_s2 < budget:
+    while ss and ss[-1] > length and boost < max_boost:
         boost = min(max_boost, boost * 1.25)
         ss, vs, as_ = _s_curve(v0, a0, T, min(boost * a_max_m_s2, budget), boost * j, drag, onset)
     if not ss:

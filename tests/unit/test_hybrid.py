@@ -10,17 +10,19 @@ import pytest
 from app.config import (
     CameraConfig,
     EscapeConfig,
+    LimitsConfig,
     PlannerConfig,
     PointMemoryConfig,
     RouteConfig,
     ShieldConfig,
     ShieldFacing,
 )
+from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionState
 from app.planning.hybrid import BackedOut, FaceTurn, HybridPlanner, RoutePlanned, YawScan
 from app.planning.lqr import LawMode
-from app.planning.patches import check_rollout
+from app.planning.patches import check_rollout, stop_along, stop_fits
 from app.planning.protocol import (
     CollisionPredicted,
     DiscardReason,
@@ -87,6 +89,35 @@ def test_free_space_gives_a_t_h_patch_from_the_queued_end() -> None:
     assert len(patch) == pl.engine.n_h
     assert patch.t_s[0] == pytest.approx(1.2 + CFG.t_s_s)
     assert patch.p_W[0, 0] > 0.3
+
+
+def test_a_patch_ends_where_a_stop_still_fits_on_the_checked_tail() -> None:
+    # at the sweep's 5 m/s limits, from 3 m/s while accelerating at 4 m/s^2: a stop from
+    # the T_h end (about 5 m/s, still accelerating) would overrun the 0.9 s tail, so
+    # less than T_h is kept, and from its end the stop ends on the rest of the rollout
+    fast = LimitsConfig(v_max_m_s=5.0, a_max_m_s2=5.0)
+    cfg = PlannerConfig(escape=FIXED, route=NO_ROUTE, limits=fast)
+    pl = _planner(cfg)
+    st = pl.initial_state(_vs(0.0), Goal(40.0, 0.0, 1.5))
+    p0, v0, a0 = np.array([1.0, 0.0, 1.5]), np.array([3.0, 0.0, 0.0]), np.array([4.0, 0.0, 0.0])
+    qe = TrajectorySample(1.2, p0, v0, a0, 0.0)
+    st1, patch, _ = pl.step(st, _vs(1.0, p0 - 0.3, v0), _render(p0), qe)
+    assert patch is not None and st1.tail is not None
+    assert 1 <= len(patch) < pl.engine.n_h
+    np.testing.assert_allclose(st1.tail.p_W[0], patch.end().p_W)
+    assert stop_fits(st1.tail, fast)
+    # the full T_h would not have fitted
+    full = pl.engine.rollout(LawMode.GOAL, 1.2, p0, v0, st1.reference_W, a0_W=a0)
+    assert not stop_fits(full, fast, pl.engine.n_h)
+    # and the stop a discard would queue from there keeps to the checked positions
+    stop = stop_along(st1.tail, fast.a_max_m_s2, fast.j_max_m_s3, drag_per_s=1.0, onset_jerk_m_s3=6.0)
+    assert stop.p_W[-1, 0] <= st1.tail.p_W[-1, 0] + 1e-9
+
+
+def test_stop_fits_refuses_a_start_outside_the_path() -> None:
+    full = _planner().engine.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (1, 0, 0), (5, 0, 1.5))
+    with pytest.raises(PlanningError, match="outside the path"):
+        stop_fits(full, CFG.limits, len(full))
 
 
 def test_no_patch_while_the_queue_reaches_beyond_the_replan_lead() -> None:
