@@ -541,7 +541,7 @@ class HybridPlanner:
             plans.append((Mode.GOAL, aim))
         plans.append((state.mode, state.reference_W))
         rollouts = [self.engine.rollout(_LAW[m], t0, p0, v0, ref, a0_W=a0) for m, ref in plans]
-        verdicts = check_rollouts(self.checker, frame, rollouts, state.seen)
+        verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
         free = [i for i, v in enumerate(verdicts) if v.state is CollisionState.FREE]
         if free:
             mode, ref = plans[free[0]]
@@ -688,7 +688,8 @@ class HybridPlanner:
         yaw0 = s.yaw_rad if self.yawing and math.isfinite(s.yaw_rad) else self.yaw_rad
         aim = self._near_climb(self._aim(state), s.p_W, p_veh_W, yaw_veh_rad)
         rollout = self.engine.rollout(LawMode.GOAL, s.t_s, s.p_W, s.v_W, aim, a0_W=s.a_W)
-        if check_rollouts(self.checker, frame, [rollout], state.seen)[0].state is not CollisionState.FREE:
+        verdict = check_rollouts(self.checker, frame, [rollout], state.seen, state.seen_map)[0]
+        if verdict.state is not CollisionState.FREE:
             return None
         events.append(self._switch(now, state, Mode.GOAL, _state_vector(s.p_W, s.v_W), aim))
         state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
@@ -878,7 +879,8 @@ class HybridPlanner:
         tries = free[: ecfg.max_rollouts]
         for batch in (tries[:1], tries[1:]):
             rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k], a0_W=a0_W) for k in batch]
-            for k, rollout, verdict in zip(batch, rollouts, check_rollouts(self.checker, frame, rollouts, state.seen)):
+            verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
+            for k, rollout, verdict in zip(batch, rollouts, verdicts):
                 if verdict.state is CollisionState.FREE:
                     return result(int(k)), rollout
         return result(int(free[0])), None

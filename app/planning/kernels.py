@@ -46,8 +46,7 @@ def rollout_kernel(t0, p0, v0, ref, gains, a0, n, limits):  # type: ignore[no-un
     law. ``a0``: the acceleration the start was reached with, NaN where unknown (the
     first command is then free of the jerk limit). ``limits``: (T, a_max, v_max,
     v_z_max, j_max, drag, budget, onset), j_max and onset NaN for none, budget inf
-    for none. The loop
-    is the one documented in
+    for none. The loop is the one documented in
     :meth:`app.planning.patches.RolloutEngine.rollout`. (Few arguments: the call's
     type dispatch costs about a microsecond an argument.)
     """

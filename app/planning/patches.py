@@ -45,6 +45,7 @@ from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.memory import PointMemory
 from app.planning.kernels import follow_yaw_kernel, rollout_kernel, rollout_verdicts_kernel
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
+from app.planning.route import SeenMap
 from app.planning.trajectory import Trajectory
 
 __all__ = [
@@ -230,7 +231,11 @@ class RolloutCheck:
 
 
 def check_rollout(
-    checker: CollisionChecker, frame: DepthFrame, rollout: Rollout, memory: PointMemory | None = None
+    checker: CollisionChecker,
+    frame: DepthFrame,
+    rollout: Rollout,
+    memory: PointMemory | None = None,
+    seen_map: SeenMap | None = None,
 ) -> RolloutCheck:
     """Batch collision check of every rollout sample against one depth frame.
 
@@ -257,18 +262,32 @@ def check_rollout(
     nearer to it than the rollout's start is, is a COLLISION (a rollout that starts
     close to an obstacle may still move away).
 
+    The memory forgets in ``keep_s``, and the near field is flown on the strength of
+    a checked tail that a turn in place or a start from rest does not have: a creep
+    from rest toward an obstacle that has been beside the vehicle, out of view, for
+    longer than that was FREE (a lockstep flight grazed so at 0.3 m/s). With the
+    flight's ``seen_map`` (:class:`app.planning.route.SeenMap`, every return near the
+    cruise altitude since take-off), the near-field samples are also held to the
+    memory's rule against its cells, by horizontal distance.
+
     Parameters
     ----------
     checker : CollisionChecker
     frame : DepthFrame
     rollout : Rollout
     memory : PointMemory, optional
+    seen_map : SeenMap, optional
+        Used only with a ``memory`` (its radius).
     """
-    return check_rollouts(checker, frame, [rollout], memory)[0]
+    return check_rollouts(checker, frame, [rollout], memory, seen_map)[0]
 
 
 def check_rollouts(
-    checker: CollisionChecker, frame: DepthFrame, rollouts: list[Rollout], memory: PointMemory | None = None
+    checker: CollisionChecker,
+    frame: DepthFrame,
+    rollouts: list[Rollout],
+    memory: PointMemory | None = None,
+    seen_map: SeenMap | None = None,
 ) -> list[RolloutCheck]:
     """:func:`check_rollout` for several rollouts with a single batch call of the checker."""
     if not rollouts:
@@ -281,6 +300,14 @@ def check_rollouts(
     sh = checker.shield
     R_WS = pf.R_WS
     near_all = checker.near_field_kind(frame, p_all)
+    if d_mem is not None and seen_map is not None and len(seen_map):
+        # the near field (and each rollout's start, the rule's reference) against
+        # everything seen near the cruise altitude since take-off
+        ask = near_all != 0
+        ask[np.cumsum([0] + [len(r) for r in rollouts[:-1]])] = True
+        idx = np.flatnonzero(ask)
+        d_mem = d_mem.copy()
+        d_mem[idx] = np.minimum(d_mem[idx], seen_map.distance_xy(p_all[idx], r_mem))
     # offsets sideways and vertically in the shield frame (F_W for the thesis's shield)
     off = (p_all - frame.p_WB_W) @ R_WS
     # ... and that stay in front of the vehicle: within half a shield of where it was

@@ -90,6 +90,38 @@ class SeenMap:
             return self
         return replace(self, keys=merged)
 
+    def distance_xy(self, q_W: NDArray[np.float64], upper_m: float) -> NDArray[np.float64]:
+        """Horizontal distance (M,) from each point (M, 3) to the nearest occupied cell's centre, metres.
+
+        ``inf`` where no cell centre is nearer than ``upper_m``, and for points outside
+        the mapped band (``|z - z_m| > band_m``): the map says nothing there. Each
+        point looks up the cells of the square of half side ``upper_m`` around it in
+        the sorted keys.
+        """
+        q = np.asarray(q_W, dtype=float).reshape(-1, 3)
+        out = np.full(q.shape[0], np.inf)
+        if not upper_m > 0:
+            raise PlanningError(f"upper_m must be > 0, got {upper_m!r}")
+        inside = np.flatnonzero(np.abs(q[:, 2] - self.z_m) <= self.band_m)
+        if inside.size == 0 or len(self) == 0:
+            return out
+        c = self.cell_m
+        r = int(math.ceil(upper_m / c))
+        d = np.arange(-r, r + 1)
+        dx, dy = (g.ravel() for g in np.meshgrid(d, d, indexing="ij"))
+        base = np.floor(q[inside, :2] / c).astype(np.int64) + _OFFSET
+        kx = base[:, :1] + dx[None, :]
+        ky = base[:, 1:] + dy[None, :]
+        keys = (kx << _BITS) | ky  # (m, (2r + 1)^2)
+        pos = np.searchsorted(self.keys, keys)
+        hit = self.keys[np.minimum(pos, len(self) - 1)] == keys
+        centre_x = (kx - _OFFSET + 0.5) * c
+        centre_y = (ky - _OFFSET + 0.5) * c
+        dist = np.hypot(centre_x - q[inside, :1], centre_y - q[inside, 1:2])
+        dist = np.where(hit, dist, np.inf).min(axis=1)
+        out[inside] = np.where(dist < upper_m, dist, np.inf)
+        return out
+
     def cells(self) -> NDArray[np.int64]:
         """The occupied cells as (N, 2) indices ``floor(xy / cell_m)``."""
         return np.stack([(self.keys >> _BITS) - _OFFSET, (self.keys & ((1 << _BITS) - 1)) - _OFFSET], axis=1)

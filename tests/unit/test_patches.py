@@ -630,6 +630,46 @@ def test_a_remembered_obstacle_the_current_image_does_not_show_is_a_collision() 
     assert both[0].state is CollisionState.FREE and both[1].remembered
 
 
+def test_a_blind_creep_toward_an_obstacle_seen_long_ago_is_a_collision_on_the_seen_map() -> None:
+    from app.planning.route import SeenMap
+
+    # from rest, a creep kept inside the near field's depth: blind all the way, so
+    # FREE on the image, and the 3 s point memory has forgotten the pillar beside it
+    # (0.12 m left of where the creep ends); the flight's seen map still has it
+    r = ENGINE.rollout(LawMode.ESCAPE, 0.0, (0.2, 0.0, 1.5), (0, 0, 0), (0.35, 0.15, 1.5))
+    frame = _wall_frame(8.0)
+    memory = PointMemory()  # empty: nothing seen in its last keep_s
+    assert check_rollout(CHECKER, frame, r, memory).state is CollisionState.FREE
+    pillar = np.array([[0.40, 0.30, 1.5], [0.45, 0.30, 1.6], [0.50, 0.32, 1.4]])
+    seen_map = SeenMap(0.1, 1.5, 0.4).add(pillar)
+    v = check_rollout(CHECKER, frame, r, memory, seen_map)
+    assert v.blind == len(r) and v.state is CollisionState.COLLISION and v.remembered
+    d_end = np.min(np.hypot(*(r.p_W[v.index, :2] - (np.floor(pillar[:, :2] / 0.1) + 0.5) * 0.1).T))
+    assert d_end < memory.radius_m
+    # the map is not held against samples the image checks: the same pillar 2 m
+    # ahead of a fast rollout, where the current image shows open space
+    far = SeenMap(0.1, 1.5, 0.4).add(pillar + [2.0, -0.3, 0.0])
+    fast = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (1.5, 0, 0), (20, 0, 1.5))
+    assert check_rollout(CHECKER, _wall_frame(11.0), fast, memory, far).state is CollisionState.FREE
+    # nor without a point memory (whose radius it uses), nor beside the band
+    assert check_rollout(CHECKER, frame, r, None, seen_map).state is CollisionState.FREE
+    high = SeenMap(0.1, 3.0, 0.4).add(pillar + [0.0, 0.0, 1.5])
+    assert check_rollout(CHECKER, frame, r, memory, high).state is CollisionState.FREE
+
+
+def test_the_seen_map_distance_is_horizontal_to_cell_centres_within_the_band() -> None:
+    from app.planning.route import SeenMap
+
+    m = SeenMap(0.1, 1.5, 0.4).add(np.array([[1.0, 0.0, 1.5], [1.05, 0.02, 1.6], [3.0, 3.0, 1.5]]))
+    q = np.array([[1.2, 0.0, 1.5], [0.7, 0.0, 1.5], [1.0, 0.0, 2.5], [2.9, 2.95, 1.1]])
+    d = m.distance_xy(q, 0.25)
+    np.testing.assert_allclose(d[[0, 3]], [math.hypot(0.15, 0.05), math.hypot(0.15, 0.1)])
+    assert math.isinf(d[1]) and math.isinf(d[2])  # beyond the bound; above the band
+    assert np.all(np.isinf(SeenMap(0.1, 1.5, 0.4).distance_xy(q, 0.25)))
+    with pytest.raises(PlanningError, match="upper_m"):
+        m.distance_xy(q, 0.0)
+
+
 def test_a_rollout_moving_away_from_a_remembered_point_near_its_start_is_free() -> None:
     r = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5))
     now = _wall_frame(11.0)
