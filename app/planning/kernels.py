@@ -24,7 +24,15 @@ import numba
 import numpy as np
 from numba import float64, int8, int64, types
 
-__all__ = ["rollout_kernel", "follow_yaw_kernel", "trail_pick_kernel", "rollout_verdicts_kernel"]
+__all__ = [
+    "rollout_kernel",
+    "follow_yaw_kernel",
+    "trail_pick_kernel",
+    "rollout_verdicts_kernel",
+    "s_curve_kernel",
+    "seen_distance_kernel",
+    "polyline_head_kernel",
+]
 
 _vec = float64[::1]
 _mat = float64[:, ::1]
@@ -280,3 +288,109 @@ def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # ty
         out[m, 2] = blind
         s += n
     return out
+
+
+@numba.njit(
+    types.Tuple((_vec, _vec, _vec))(float64, float64, float64, float64, float64, float64, float64),
+    cache=True,
+    nogil=True,
+)
+def s_curve_kernel(v0, a0, T, a_lim, j, drag, onset):  # type: ignore[no-untyped-def]
+    """(arc lengths, speeds, accelerations) of the S-curve stop of :func:`app.planning.patches._s_curve`.
+
+    Each acceleration is the one applied to reach its sample (the caller shifts them
+    to the one applied from it). ``j`` and ``onset`` may be inf (no limit).
+    """
+    cap = 256
+    ss = np.empty(cap)
+    vs = np.empty(cap)
+    ap = np.empty(cap)
+    m = 0
+    s, v = 0.0, v0
+    a = min(max(a0, -a_lim), a_lim)
+    for _ in range(100_000):
+        if v <= 1e-9:
+            break
+        if a < 0.0 and v <= a * a / (2.0 * j) + 1e-12:
+            a = min(0.0, a + j * T)  # ease off
+        else:
+            # no faster than the autopilot follows: once braking, the thrust demand
+            # a + drag v changes by ramp + drag |a|, within onset
+            ramp = min(j, onset + drag * min(a, 0.0))
+            if ramp > 0.0:
+                a = max(-a_lim, a - ramp * T)
+        landing = v + a * T <= 1e-9
+        if landing:
+            a = -v / T  # the last step lands at rest (exactly: v + a T may round above 0)
+        s += v * T + 0.5 * a * T * T
+        v = 0.0 if landing else v + a * T
+        if m == cap:
+            cap *= 2
+            ss2, vs2, ap2 = np.empty(cap), np.empty(cap), np.empty(cap)
+            ss2[:m], vs2[:m], ap2[:m] = ss[:m], vs[:m], ap[:m]
+            ss, vs, ap = ss2, vs2, ap2
+        ss[m], vs[m], ap[m] = s, v, a
+        m += 1
+    return ss[:m].copy(), vs[:m].copy(), ap[:m].copy()
+
+
+@numba.njit(
+    float64[::1](_in_mat, types.Array(int64, 1, "C", readonly=True), float64, float64, float64, float64, int64, int64),
+    cache=True,
+    nogil=True,
+)
+def seen_distance_kernel(q, keys, cell, z_m, band, upper, bits, offset):  # type: ignore[no-untyped-def]
+    """Horizontal distance from each point of ``q`` (M, 3) to the nearest occupied cell's centre.
+
+    See :meth:`app.planning.route.SeenMap.distance_xy`: ``keys`` sorted, each
+    ``(ix + offset) << bits | (iy + offset)``; inf beyond ``upper`` or outside the band.
+    """
+    m = q.shape[0]
+    out = np.full(m, np.inf)
+    n = keys.shape[0]
+    if n == 0:
+        return out
+    r = int(math.ceil(upper / cell))
+    for i in range(m):
+        x, y, z = q[i, 0], q[i, 1], q[i, 2]
+        if abs(z - z_m) > band:
+            continue
+        bx = int(math.floor(x / cell)) + offset
+        by = int(math.floor(y / cell)) + offset
+        best = np.inf
+        for dx in range(-r, r + 1):
+            # a row of the square is a run of consecutive keys: one search, then a scan
+            kx = bx + dx
+            first = (kx << bits) | (by - r)
+            last = (kx << bits) | (by + r)
+            p = np.searchsorted(keys, first)
+            while p < n and keys[p] <= last:
+                ky = keys[p] - (kx << bits)
+                d = math.hypot((kx - offset + 0.5) * cell - x, (ky - offset + 0.5) * cell - y)
+                if d < best:
+                    best = d
+                p += 1
+        if best < upper:
+            out[i] = best
+    return out
+
+
+@numba.njit(types.Tuple((_vec, float64))(_in_mat), cache=True, nogil=True)
+def polyline_head_kernel(P):  # type: ignore[no-untyped-def]
+    """(unit direction of the first segment longer than 1e-9 m, total length of those segments) of ``P`` (N, 3).
+
+    The direction is NaN when there is no such segment. The lengths are summed in
+    order, as :func:`app.planning.patches._polyline`'s cumulative sum does.
+    """
+    u = np.full(3, np.nan)
+    total = 0.0
+    found = False
+    for k in range(P.shape[0] - 1):
+        dx, dy, dz = P[k + 1, 0] - P[k, 0], P[k + 1, 1] - P[k, 1], P[k + 1, 2] - P[k, 2]
+        length = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if length > 1e-9:
+            if not found:
+                u[0], u[1], u[2] = dx / length, dy / length, dz / length
+                found = True
+            total += length
+    return u, total

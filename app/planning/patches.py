@@ -43,7 +43,13 @@ from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.memory import PointMemory
-from app.planning.kernels import follow_yaw_kernel, rollout_kernel, rollout_verdicts_kernel
+from app.planning.kernels import (
+    follow_yaw_kernel,
+    polyline_head_kernel,
+    rollout_kernel,
+    rollout_verdicts_kernel,
+    s_curve_kernel,
+)
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.route import SeenMap
 from app.planning.trajectory import Trajectory
@@ -497,7 +503,7 @@ def untangle(path_W: ArrayLike, radius_m: float) -> NDArray[np.intp]:
 
 def _s_curve(
     v0: float, a0: float, t_s_s: float, a_lim: float, j: float, drag: float = 0.0, onset: float = math.inf
-) -> tuple[list[float], list[float], list[float]]:
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Arc lengths, speeds and accelerations (each the one applied from its sample) of a stop.
 
     An S-curve from speed ``v0`` and along-path acceleration ``a0``: the deceleration
@@ -507,31 +513,14 @@ def _s_curve(
     at most ``onset`` while the acceleration is still forward, then at most
     ``onset - drag |a|``, since holding a deceleration ``|a|`` against a falling drag
     already takes ``drag |a|`` of the rate at which the thrust demand ``a + drag v``
-    may change.
+    may change. The loop is compiled (:func:`app.planning.kernels.s_curve_kernel`):
+    each kept patch asks whether a stop from its end fits.
     """
-    T = t_s_s
-    s, v, a = 0.0, v0, min(max(a0, -a_lim), a_lim)
-    ss, vs, applied = [], [], []
-    for _ in range(100_000):
-        if v <= 1e-9:
-            break
-        if a < 0.0 and v <= a * a / (2.0 * j) + 1e-12:
-            a = min(0.0, a + j * T)  # ease off
-        else:
-            # no faster than the autopilot follows: once braking, the thrust demand
-            # a + drag v changes by ramp + drag |a|, within onset
-            ramp = min(j, onset + drag * min(a, 0.0))
-            if ramp > 0.0:
-                a = max(-a_lim, a - ramp * T)
-        landing = v + a * T <= 1e-9
-        if landing:
-            a = -v / T  # the last step lands at rest (exactly: v + a T may round above 0)
-        s += v * T + 0.5 * a * T * T
-        v = 0.0 if landing else v + a * T
-        ss.append(s)
-        vs.append(v)
-        applied.append(a)
-    return ss, vs, applied[1:] + [0.0]
+    ss, vs, reached = s_curve_kernel(float(v0), float(a0), float(t_s_s), float(a_lim), float(j), float(drag), float(onset))
+    applied = np.empty_like(reached)
+    applied[:-1] = reached[1:]
+    applied[-1:] = 0.0
+    return ss, vs, applied
 
 
 def stop_along(
@@ -624,12 +613,11 @@ def _fits(
     onset: float,
 ) -> bool:
     """Whether the S-curve stop (``a_max``, ``j``) from (v0, a0) at ``P[0]`` ends on the polyline ``P``."""
-    geo = _polyline(np.asarray(P, dtype=float))
-    if geo is None:
+    u0, length = polyline_head_kernel(P)
+    if not math.isfinite(u0[0]):
         return True
-    u, s_cum, _ = geo
-    ss, _, _ = _s_curve(max(0.0, float(v0_W @ u[0])), float(a0_W @ u[0]), T, a_max, j, drag, onset)
-    return not ss or ss[-1] <= float(s_cum[-1])
+    ss, _, _ = s_curve_kernel(max(0.0, float(v0_W @ u0)), float(a0_W @ u0), T, a_max, j, drag, onset)
+    return ss.size == 0 or ss[-1] <= length
 
 
 def stop_fits(path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, max_boost: float = STOP_MAX_BOOST) -> bool:
@@ -668,15 +656,15 @@ def _stop_from(
     drag, onset, budget = shape
     boost = 1.0
     ss, vs, as_ = _s_curve(v0, a0, T, a_max_m_s2, j, drag, onset)
-    while ss and ss[-1] > length and boost < max_boost:
+    while ss.size and ss[-1] > length and boost < max_boost:
         boost = min(max_boost, boost * 1.25)
         ss, vs, as_ = _s_curve(v0, a0, T, min(boost * a_max_m_s2, budget), boost * j, drag, onset)
-    if not ss:
-        ss, vs, as_ = [0.0], [0.0], [0.0]
-    s_arr = np.asarray(ss)
+    if not ss.size:
+        ss, vs, as_ = np.zeros(1), np.zeros(1), np.zeros(1)
+    s_arr = ss
     k, p = _on_polyline(P, geo, s_arr)
-    v = u[k] * np.asarray(vs)[:, None]
-    a = u[k] * np.asarray(as_)[:, None]  # the last is zero: the S-curve ends at rest
+    v = u[k] * vs[:, None]
+    a = u[k] * as_[:, None]  # the last is zero: the S-curve ends at rest
     n = s_arr.size
     yaw = np.asarray(path.yaw_rad, dtype=float)[vert[k]]
     return Trajectory(t0 + T * np.arange(1, n + 1), p, v, a, yaw)

@@ -35,6 +35,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from app.config import RouteConfig
 from app.errors import PlanningError
+from app.planning.kernels import seen_distance_kernel
 
 __all__ = ["Route", "SeenMap", "climb_limited", "find_route"]
 
@@ -96,31 +97,13 @@ class SeenMap:
         ``inf`` where no cell centre is nearer than ``upper_m``, and for points outside
         the mapped band (``|z - z_m| > band_m``): the map says nothing there. Each
         point looks up the cells of the square of half side ``upper_m`` around it in
-        the sorted keys.
+        the sorted keys, a row of the square a search (compiled,
+        :func:`app.planning.kernels.seen_distance_kernel`).
         """
-        q = np.asarray(q_W, dtype=float).reshape(-1, 3)
-        out = np.full(q.shape[0], np.inf)
+        q = np.ascontiguousarray(np.asarray(q_W, dtype=float).reshape(-1, 3))
         if not upper_m > 0:
             raise PlanningError(f"upper_m must be > 0, got {upper_m!r}")
-        inside = np.flatnonzero(np.abs(q[:, 2] - self.z_m) <= self.band_m)
-        if inside.size == 0 or len(self) == 0:
-            return out
-        c = self.cell_m
-        r = int(math.ceil(upper_m / c))
-        d = np.arange(-r, r + 1)
-        dx, dy = (g.ravel() for g in np.meshgrid(d, d, indexing="ij"))
-        base = np.floor(q[inside, :2] / c).astype(np.int64) + _OFFSET
-        kx = base[:, :1] + dx[None, :]
-        ky = base[:, 1:] + dy[None, :]
-        keys = (kx << _BITS) | ky  # (m, (2r + 1)^2)
-        pos = np.searchsorted(self.keys, keys)
-        hit = self.keys[np.minimum(pos, len(self) - 1)] == keys
-        centre_x = (kx - _OFFSET + 0.5) * c
-        centre_y = (ky - _OFFSET + 0.5) * c
-        dist = np.hypot(centre_x - q[inside, :1], centre_y - q[inside, 1:2])
-        dist = np.where(hit, dist, np.inf).min(axis=1)
-        out[inside] = np.where(dist < upper_m, dist, np.inf)
-        return out
+        return seen_distance_kernel(q, self.keys, self.cell_m, self.z_m, self.band_m, float(upper_m), _BITS, _OFFSET)
 
     def cells(self) -> NDArray[np.int64]:
         """The occupied cells as (N, 2) indices ``floor(xy / cell_m)``."""
