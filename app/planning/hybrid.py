@@ -892,9 +892,8 @@ class HybridPlanner:
         what the autopilot can (:class:`app.config.LimitsConfig`'s thrust budget and
         onset). A patch accelerating hard at speed may otherwise end where braking
         takes longer than the checked tail, and a later discard would stop it past
-        what was checked.
-        When no sample qualifies (a rollout slowing into its reference on a short
-        path), the whole ``keep`` stays.
+        what was checked. When no sample qualifies (a rollout slowing into its
+        reference on a short path), the whole ``keep`` stays.
         """
         lim = self.cfg.limits
         if stop_fits(rollout, lim, keep):

@@ -21,7 +21,9 @@ vehicle's linear drag: at speed the drag takes most of the tilt, and a plan that
 accelerates hard at 5 m/s asks more than PX4's tilt limit, so the vehicle falls
 behind it, its velocity integrator winds up, and it overshoots what was checked
 (the command is scaled down along its direction to the budget's edge; braking,
-which the drag helps, is rarely cut). Every sample keeps time, position,
+which the drag helps, is rarely cut). The budget's rate is bounded too: the demand
+``a + D v`` changes by at most ``onset T`` a step (PX4 SITL follows its
+acceleration setpoint at about MPC_JERK_MAX). Every sample keeps time, position,
 velocity and the acceleration applied from it, consistent with the ZOH update
 ``p' = p + v T + a T^2 / 2``, ``v' = v + a T``: the streamer sends all three.
 
@@ -631,6 +633,8 @@ def stop_fits(path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, 
     """
     if not 0 <= start < len(path):
         raise PlanningError(f"stop_fits: start {start} outside the path (0..{len(path) - 1})")
+    if not max_boost >= 1.0:
+        raise PlanningError(f"stop_fits: max_boost must be >= 1, got {max_boost!r}")
     if start == len(path) - 1:
         return not bool(np.any(path.v_W[start]))
     T = float(path.t_s[1] - path.t_s[0])

@@ -103,6 +103,8 @@ class SeenMap:
         q = np.ascontiguousarray(np.asarray(q_W, dtype=float).reshape(-1, 3))
         if not upper_m > 0:
             raise PlanningError(f"upper_m must be > 0, got {upper_m!r}")
+        if not np.isfinite(q).all():
+            raise PlanningError("seen map: query points must be finite")
         return seen_distance_kernel(q, self.keys, self.cell_m, self.z_m, self.band_m, float(upper_m), _BITS, _OFFSET)
 
     def cells(self) -> NDArray[np.int64]:

@@ -114,10 +114,12 @@ def test_a_patch_ends_where_a_stop_still_fits_on_the_checked_tail() -> None:
     assert stop.p_W[-1, 0] <= st1.tail.p_W[-1, 0] + 1e-9
 
 
-def test_stop_fits_refuses_a_start_outside_the_path() -> None:
+def test_stop_fits_refuses_a_start_outside_the_path_and_a_boost_below_one() -> None:
     full = _planner().engine.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (1, 0, 0), (5, 0, 1.5))
     with pytest.raises(PlanningError, match="outside the path"):
         stop_fits(full, CFG.limits, len(full))
+    with pytest.raises(PlanningError, match="max_boost"):
+        stop_fits(full, CFG.limits, 0, max_boost=0.5)
 
 
 def test_no_patch_while_the_queue_reaches_beyond_the_replan_lead() -> None:

@@ -668,6 +668,8 @@ def test_the_seen_map_distance_is_horizontal_to_cell_centres_within_the_band() -
     assert np.all(np.isinf(SeenMap(0.1, 1.5, 0.4).distance_xy(q, 0.25)))
     with pytest.raises(PlanningError, match="upper_m"):
         m.distance_xy(q, 0.0)
+    with pytest.raises(PlanningError, match="finite"):
+        m.distance_xy(np.array([[np.nan, 0.0, 1.5]]), 0.25)
 
 
 def test_a_rollout_moving_away_from_a_remembered_point_near_its_start_is_free() -> None:
