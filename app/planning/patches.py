@@ -300,6 +300,7 @@ def check_rollouts(
     """:func:`check_rollout` for several rollouts with a single batch call of the checker."""
     if not rollouts:
         return []
+    lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
     p_all = np.concatenate([r.p_W for r in rollouts])
     states_all = checker.check(frame, p_all)
     r_mem = memory.radius_m if memory is not None else 0.0
@@ -312,7 +313,7 @@ def check_rollouts(
         # the near field (and each rollout's start, the rule's reference) against
         # everything seen near the cruise altitude since take-off
         ask = near_all != 0
-        ask[np.cumsum([0] + [len(r) for r in rollouts[:-1]])] = True
+        ask[np.cumsum(lengths) - lengths] = True
         idx = np.flatnonzero(ask)
         d_mem = d_mem.copy()
         d_mem[idx] = np.minimum(d_mem[idx], seen_map.distance_xy(p_all[idx], r_mem))
@@ -323,13 +324,12 @@ def check_rollouts(
     # that ends there), sideways and vertically, so that a sideways move is never
     # flown blind (the autopilot lags the plan by tenths of a metre in a turn, which
     # would otherwise make every rollout from the queued end leave the view)
-    p_start = np.repeat(np.stack([r.p_W[0] for r in rollouts]), [len(r) for r in rollouts], axis=0)
+    p_start = np.repeat(np.stack([r.p_W[0] for r in rollouts]), lengths, axis=0)
     off0 = (p_all - p_start) @ R_WS
     # ... and not behind either: a rollout along the shield's -x axis (away from where
     # the camera looks, as after a yaw scan turned it) stays within half a shield
     # sideways of where it starts, and is blind all the way (the box test and the
     # verdicts: :func:`app.planning.kernels.rollout_verdicts_kernel`)
-    lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
     prm = np.array([0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m, r_mem])
     verdicts = rollout_verdicts_kernel(states_all, near_all, off, off0, _NO_DISTANCES if d_mem is None else d_mem, lengths, prm)
     out: list[RolloutCheck] = []
@@ -638,10 +638,15 @@ def stop_fits(path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, 
     if start == len(path) - 1:
         return not bool(np.any(path.v_W[start]))
     T = float(path.t_s[1] - path.t_s[0])
-    j = math.inf if limits.j_max_m_s3 is None else max_boost * float(limits.j_max_m_s3)
+    j = math.inf if limits.j_max_m_s3 is None else float(limits.j_max_m_s3)
     onset = math.inf if limits.onset_jerk_m_s3 is None else float(limits.onset_jerk_m_s3)
-    a_lim = min(max_boost * limits.a_max_m_s2, limits.thrust_budget_m_s2())
-    return _fits(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j, limits.drag_per_s, onset)
+    a_lim, j_lim = _boosted(limits.a_max_m_s2, j, max_boost, limits.thrust_budget_m_s2())
+    return _fits(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j_lim, limits.drag_per_s, onset)
+
+
+def _boosted(a_max: float, j: float, boost: float, budget: float) -> tuple[float, float]:
+    """(deceleration, ramp) of a stop boosted ``boost`` times, its deceleration within ``budget``."""
+    return min(boost * a_max, budget), boost * j
 
 
 def _stop_from(
@@ -662,14 +667,13 @@ def _stop_from(
     ss, vs, as_ = _s_curve(v0, a0, T, a_max_m_s2, j, drag, onset)
     while ss.size and ss[-1] > length and boost < max_boost:
         boost = min(max_boost, boost * 1.25)
-        ss, vs, as_ = _s_curve(v0, a0, T, min(boost * a_max_m_s2, budget), boost * j, drag, onset)
+        ss, vs, as_ = _s_curve(v0, a0, T, *_boosted(a_max_m_s2, j, boost, budget), drag, onset)
     if not ss.size:
         ss, vs, as_ = np.zeros(1), np.zeros(1), np.zeros(1)
-    s_arr = ss
-    k, p = _on_polyline(P, geo, s_arr)
+    k, p = _on_polyline(P, geo, ss)
     v = u[k] * vs[:, None]
     a = u[k] * as_[:, None]  # the last is zero: the S-curve ends at rest
-    n = s_arr.size
+    n = ss.size
     yaw = np.asarray(path.yaw_rad, dtype=float)[vert[k]]
     return Trajectory(t0 + T * np.arange(1, n + 1), p, v, a, yaw)
 
