@@ -36,6 +36,7 @@ __all__ = [
     "LimitsConfig",
     "EscapeConfig",
     "ApfConfig",
+    "ArrivalConfig",
     "PlannerConfig",
     "PlannerKind",
     "AbortPolicy",
@@ -437,6 +438,26 @@ class ApfConfig(_Model):
     max_heading_deg: Annotated[float, Field(gt=0, lt=90)] = 20.0
 
 
+class ArrivalConfig(_Model):
+    """How the GOAL law arrives at the goal plane.
+
+    The GOAL law converges on the goal aim point, and its LQR (R = 3) slows the
+    vehicle in proportion to the distance left: at rest in the error's direction
+    its command is zero at v = (k_p / k_v) d, about 0.53 d at the thesis's Q and R.
+    At 4 m/s it slows from 7.5 m out and creeps the last metre, an e-fold about
+    every 1.9 s. The goal is a plane reached on or past it at rest, not a point to
+    converge on. With ``at_cruise`` the GOAL law aims ``v_max k_v / k_p`` beyond
+    the aim point (along +x, through the plane), so that its rollouts cross the
+    plane at cruise; a kept patch whose rollout crosses it ends instead at the
+    earliest sample from which an S-curve stop (``a_max``, ``j_max``) comes to rest
+    on or past the plane, on the checked rollout, and that stop is flown. The way
+    a route follows is not changed (its aim is a corner to slow into). Off: the
+    thesis, the goal aim point converged on.
+    """
+
+    at_cruise: bool = True
+
+
 class PlannerConfig(_Model):
     """Receding-horizon planner settings (thesis chapter 4).
 
@@ -463,6 +484,7 @@ class PlannerConfig(_Model):
     apf: ApfConfig = ApfConfig()
     point_memory: PointMemoryConfig = PointMemoryConfig()
     route: RouteConfig = RouteConfig()
+    arrival: ArrivalConfig = ArrivalConfig()
     goal_tolerance_m: PosFloat = 0.3
     stop_speed_m_s: PosFloat = 0.2
     stuck_timeout_s: PosFloat = 8.0

@@ -18,13 +18,14 @@
 # camera's vertical view; a way on from rest that leaves more than 15 deg off the
 # heading is faced first, by a turn in place (escape.face_from_rest_deg). ESCAPE is
 # left at any frame at which the way to the goal is checked free. The goal is
-# reached on or past the plane, at rest.
+# reached on or past the plane, at rest: near it the GOAL law aims beyond the plane,
+# so that it is crossed at cruise and stopped on, not crept up to (planner.arrival).
 # To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
 #                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0,
 #                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0, face_from_rest_deg: 0.0,
 #                      near_climb_deg: 0.0},
-#            point_memory: {enabled: false}, route: {enabled: false}}
+#            point_memory: {enabled: false}, route: {enabled: false}, arrival: {at_cruise: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml
 #   depthpilot run missions/obstacle_field.yaml

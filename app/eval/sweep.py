@@ -80,12 +80,19 @@ def _apf(m: ObstacleFieldMission) -> dict[str, Any]:
 
 
 def _thesis(m: ObstacleFieldMission) -> dict[str, Any]:
-    # the thesis's escape search (4 directions, one plane, closest first) and its
-    # collision check of the current frame alone, on the mission's other planner settings
+    # the thesis's escape search (4 directions, one plane, closest first), its
+    # collision check of the current frame alone and its GOAL law converging on the
+    # goal point, on the mission's other planner settings
     preset = getattr(EscapeConfig, "thesis", None)
     if preset is None:
         raise UsageError("planner 'thesis' needs EscapeConfig.thesis(), which this version lacks")
-    return {"kind": PlannerKind.HYBRID, "escape": preset(), "point_memory": {"enabled": False}, "route": {"enabled": False}}
+    return {
+        "kind": PlannerKind.HYBRID,
+        "escape": preset(),
+        "point_memory": {"enabled": False},
+        "route": {"enabled": False},
+        "arrival": {"at_cruise": False},
+    }
 
 
 # planner names of --planner: the changes each makes to the mission's planner config

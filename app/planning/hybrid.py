@@ -94,7 +94,7 @@ from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
-from app.planning.kernels import trail_pick_kernel
+from app.planning.kernels import s_curve_kernel, trail_pick_kernel
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
@@ -373,6 +373,14 @@ class HybridPlanner:
         self._shield_ahead_m = shield.psi_x_m - float(camera.p_BC_B[0])
         self.yaw_rad = float(yaw_rad)
         self.yaw_rate_rad_s = math.radians(ecfg.yaw_rate_max_deg_s)
+        # how far beyond the goal aim point the GOAL law aims (planner.arrival): its
+        # command along the error vanishes at v = (k_p / k_v) d, so from this far it
+        # runs at v_max (0: converge on the aim point, the thesis)
+        law = self.design.goal
+        self._carry_m = (
+            cfg.limits.v_max_m_s * float(law.k_v[0]) / float(law.k_p[0]) if cfg.arrival.at_cruise else 0.0
+        )
+        self._rollout_reach_m = cfg.limits.v_max_m_s * (cfg.t_h_s + cfg.t_safety_s)
         self.P = {
             Mode.GOAL: lyapunov_matrix(self.design.goal.A_cl, self.design.goal.Q),
             Mode.ESCAPE: lyapunov_matrix(self.design.escape.A_cl, self.design.escape.Q),
@@ -517,7 +525,7 @@ class HybridPlanner:
             state, routed = self._perceive(state, frame, now, p0, dist)
             if routed is not None:
                 events.append(routed)
-        aim = self._near_climb(self._aim(state), p0, p_veh, float(vehicle_state.yaw_rad))
+        aim = self._near_climb(self._carried(state, p0, self._aim(state)), p0, p_veh, float(vehicle_state.yaw_rad))
         if state.mode is Mode.GOAL:
             state = _evolve(state, reference_W=aim)
 
@@ -643,11 +651,23 @@ class HybridPlanner:
         self, state: HybridState, now: float, rollout: Rollout, yaw0_rad: float, events: list[Event]
     ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
         """Queue the kept part of the admissible ``rollout`` (its checked tail held for a stop)."""
+        yaw = self._yaw(rollout, yaw0_rad)
+        arrival = self._arrive(state, rollout, yaw)
+        if arrival is not None:
+            # flown to rest on the plane: nothing after it is planned but DONE
+            state = _evolve(
+                state,
+                last_ok_s=now,
+                tail=None,
+                stop=None,
+                queued=arrival,
+                trail_W=_extend_trail(state.trail_W, arrival.p_W),
+            )
+            return self._stuck_check(state, now, arrival, events)
         keep = self._keep(state, rollout)
         held = keep == self.engine.n_h  # a full T_h: its checked tail is held for a stop
         if held:
             keep = self._stoppable(rollout, keep)
-        yaw = self._yaw(rollout, yaw0_rad)
         patch = rollout.patch(keep, yaw)
         tail = None
         if held:
@@ -686,7 +706,7 @@ class HybridPlanner:
             return None
         s = q.sample(i)
         yaw0 = s.yaw_rad if self.yawing and math.isfinite(s.yaw_rad) else self.yaw_rad
-        aim = self._near_climb(self._aim(state), s.p_W, p_veh_W, yaw_veh_rad)
+        aim = self._near_climb(self._carried(state, s.p_W, self._aim(state)), s.p_W, p_veh_W, yaw_veh_rad)
         rollout = self.engine.rollout(LawMode.GOAL, s.t_s, s.p_W, s.v_W, aim, a0_W=s.a_W)
         verdict = check_rollouts(self.checker, frame, [rollout], state.seen, state.seen_map)[0]
         if verdict.state is not CollisionState.FREE:
@@ -700,6 +720,75 @@ class HybridPlanner:
     def _aim(self, state: HybridState) -> NDArray[np.float64]:
         """The GOAL law's reference: the route's aim point, or the goal aim point."""
         return state.route.aim_W if state.route is not None else state.goal.p_W
+
+    def _carried(self, state: HybridState, p0_W: NDArray[np.float64], aim_W: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``aim_W`` as the GOAL law flies it from ``p0_W`` (``arrival.at_cruise``).
+
+        Toward the goal (no route, or one in straight sight of it), once the plane
+        is near enough for the law to slow within a rollout, the reference is
+        carried ``v_max k_v / k_p`` beyond it along +x, so that the rollouts cross
+        the plane at cruise (:meth:`_arrive` stops them on it). Farther out the law
+        saturates at v_max anyway and the aim is left as it is.
+        """
+        route = state.route
+        if self._carry_m <= 0.0 or (route is not None and not route.direct):
+            return aim_W
+        if state.goal.x_m - float(p0_W[0]) >= self._carry_m + self._rollout_reach_m:
+            return aim_W
+        return aim_W + np.array([self._carry_m, 0.0, 0.0])
+
+    def _arrive(self, state: HybridState, rollout: Rollout, yaw: float | NDArray[np.float64]) -> Trajectory | None:
+        """The patch that stops on the goal plane, or None (``arrival.at_cruise``).
+
+        When a GOAL rollout toward the carried aim (:meth:`_carried`) crosses the plane,
+        the patch is the rollout up to its earliest sample within T_h from which an
+        S-curve stop at ``a_max`` and ``j_max`` (:func:`stop_along`, within the
+        thrust budget and onset) ends at rest on or past the plane and on the rest of
+        the rollout, which was checked; then that stop. The planned state at its end
+        satisfies G(GOAL -> DONE). None when no such sample exists (the next
+        patches come nearer).
+        """
+        if self._carry_m <= 0.0 or state.mode is not Mode.GOAL:
+            return None
+        route = state.route
+        if route is not None and not route.direct:
+            return None
+        x_g = state.goal.x_m
+        P = rollout.p_W
+        if float(P[-1, 0]) < x_g:
+            return None
+        lim = self.cfg.limits
+        T = self.cfg.t_s_s
+        j = math.inf if lim.j_max_m_s3 is None else float(lim.j_max_m_s3)
+        onset = math.inf if lim.onset_jerk_m_s3 is None else float(lim.onset_jerk_m_s3)
+        s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
+        for k in range(0, min(self.engine.n_h, len(P) - 2) + 1):
+            step = P[k + 1] - P[k]
+            norm = float(np.linalg.norm(step))
+            if norm <= 0.0:
+                continue
+            u = step / norm
+            ss, _, _ = s_curve_kernel(
+                max(0.0, float(rollout.v_W[k] @ u)), float(rollout.a_W[k] @ u), T, lim.a_max_m_s2, j, lim.drag_per_s, onset
+            )
+            end = float(s_cum[k]) + (float(ss[-1]) if ss.size else 0.0)
+            if end > float(s_cum[-1]) or float(np.interp(end, s_cum, P[:, 0])) < x_g:
+                continue
+            yaw_all = np.broadcast_to(np.asarray(yaw, dtype=float), rollout.t_s.shape).copy()
+            full = Trajectory(rollout.t_s, P, rollout.v_W, rollout.a_W, yaw_all)
+            stop = stop_along(
+                full.slice(k),
+                lim.a_max_m_s2,
+                lim.j_max_m_s3,
+                max_boost=1.0,
+                drag_per_s=lim.drag_per_s,
+                onset_jerk_m_s3=lim.onset_jerk_m_s3,
+                budget_m_s2=lim.thrust_budget_m_s2(),
+            )
+            if not state.goal.reached(float(stop.p_W[-1, 0]), self.cfg.goal_tolerance_m):
+                continue
+            return stop if k == 0 else Trajectory.concat([full.slice(1, k + 1), stop])
+        return None
 
     def _near_climb(
         self, aim_W: NDArray[np.float64], p0_W: NDArray[np.float64], p_veh_W: NDArray[np.float64], yaw_veh_rad: float

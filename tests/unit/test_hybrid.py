@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from app.config import (
+    ArrivalConfig,
     CameraConfig,
     EscapeConfig,
     LimitsConfig,
@@ -47,7 +48,7 @@ FIXED = EscapeConfig(yaw_follow_speed_m_s=0.0, yaw_scan_deg=0.0)
 NO_ROUTE = RouteConfig(enabled=False)
 CFG = PlannerConfig(escape=FIXED, route=NO_ROUTE)
 # the thesis's automaton: ESCAPE is left only at the escape point at rest
-THESIS = PlannerConfig(escape=EscapeConfig.thesis(), route=NO_ROUTE)
+THESIS = PlannerConfig(escape=EscapeConfig.thesis(), route=NO_ROUTE, arrival=ArrivalConfig(at_cruise=False))
 GOAL = Goal(12.0, 0.0, 1.5)
 
 
@@ -583,13 +584,15 @@ def test_from_rest_the_goal_aim_climbs_no_steeper_than_the_near_field_allows() -
     # 0.7 m below a goal plane 3 m ahead: the straight climb (13 deg) leaves the
     # camera's vertical view just past the near field, from rest where the rollout
     # starts at the vehicle; the aim is lowered to the allowed slope, and flown
+    # (the aim not carried past the plane, planner.arrival: the goal point itself)
     goal = Goal(3.0, 0.0, 1.7)
     p = (0.0, 0.0, 1.0)
-    off = _planner(PlannerConfig(escape=FIXED.model_copy(update={"near_climb_deg": 0.0}), route=NO_ROUTE))
+    point = ArrivalConfig(at_cruise=False)
+    off = _planner(PlannerConfig(escape=FIXED.model_copy(update={"near_climb_deg": 0.0}), route=NO_ROUTE, arrival=point))
     st, patch, events = off.step(off.initial_state(_vs(0.0, p), goal), _vs(0.0, p), _render(p), None)
     assert patch is None
     assert any(isinstance(e, PatchDiscarded) and e.reason is DiscardReason.OUT_OF_VIEW for e in events)
-    pl = _planner()
+    pl = _planner(CFG.model_copy(update={"arrival": point}))
     st, patch, events = pl.step(pl.initial_state(_vs(0.0, p), goal), _vs(0.0, p), _render(p), None)
     assert patch is not None and st.mode is Mode.GOAL
     rise = 3.0 * np.tan(np.radians(CFG.escape.near_climb_deg))
@@ -723,3 +726,83 @@ def test_the_state_update_is_dataclasses_replace_field_for_field() -> None:
         _evolve(state, last_ok=1.0)
     with pytest.raises(AttributeError):
         a.switches = 3  # type: ignore[misc]  # still frozen
+
+
+# ---------------------------------------------------------------- arrival at cruise
+
+
+def _fly_free(cfg: PlannerConfig, goal: Goal, p0=(0.0, 0.0, 1.5), t_max: float = 40.0):
+    """Lockstep in free space with a perfect tracker: (state, flown samples (t, p, v), patches)."""
+    pl = _planner(cfg)
+    p = np.asarray(p0, float)
+    st = pl.initial_state(_vs(0.0, p), goal)
+    queue: Trajectory | None = None
+    t, flown, patches = 0.0, [], []
+    while t < t_max and st.outcome is Outcome.RUNNING:
+        v = np.zeros(3)
+        if queue is not None:
+            i = min(int(np.searchsorted(queue.t_s, t)), len(queue) - 1)
+            p, v = queue.p_W[i], (queue.v_W[i] if i < len(queue) - 1 else np.zeros(3))
+        qe = None if queue is None or queue.t_s[-1] < t else queue.end()
+        st, patch, _ = pl.step(st, _vs(t, p, v), _render(p), qe)
+        if patch is not None:
+            patches.append(patch)
+            queue = patch if qe is None else Trajectory.concat([queue, patch])
+        flown.append((t, p.copy(), v.copy()))
+        t += 1 / 30
+    return st, flown, patches
+
+
+def test_the_goal_law_crosses_the_plane_at_cruise_and_stops_on_it() -> None:
+    pl = _planner()
+    v_max = CFG.limits.v_max_m_s
+    st = pl.initial_state(_vs(0.0), GOAL)
+    p0 = np.array([GOAL.x_m - 2.0, 0.0, 1.5])
+    qe = TrajectorySample(1.2, p0, np.array([v_max, 0.0, 0.0]), np.zeros(3), 0.0)
+    st1, patch, _ = pl.step(st, _vs(1.0, p0 - 0.3), _render(p0), qe)
+    assert patch is not None and st1.mode is Mode.GOAL
+    # it ends at rest on or past the plane, not short of it, and not far past it
+    assert np.all(patch.v_W[-1] == 0.0)
+    assert GOAL.x_m - CFG.goal_tolerance_m <= patch.p_W[-1, 0] <= GOAL.x_m + 1.0
+    # at cruise until the stop: no slowing into the goal point on the way
+    speed = np.linalg.norm(patch.v_W, axis=1)
+    braking = int(np.flatnonzero(np.diff(speed) < -1e-9)[0])
+    assert speed[braking] == pytest.approx(v_max, abs=0.02)
+    assert patch.p_W[braking, 0] > GOAL.x_m - 1.0
+    # on the checked rollout: it never goes past the rollout's end
+    rollout = pl.engine.rollout(LawMode.GOAL, 1.2, p0, qe.v_W, st1.reference_W, a0_W=qe.a_W)
+    assert patch.p_W[-1, 0] <= rollout.p_W[-1, 0]
+    assert check_rollout(pl.checker, _render(p0), rollout).state is CollisionState.FREE
+    # nothing is planned after it: at its end the guard fires
+    st2, patch2, events = pl.step(st1, _vs(4.0, patch.p_W[-1]), _render(patch.p_W[-1]), patch.end())
+    assert st2.outcome is Outcome.SUCCESS and patch2 is None
+    assert any(isinstance(e, GoalReached) for e in events)
+
+
+def test_far_from_the_plane_the_goal_law_aims_at_the_goal_point() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st1, _, _ = pl.step(st, _vs(1.0), _render((0, 0, 1.5)), _qe(1.2, (0.3, 0, 1.5), (1.0, 0, 0)))
+    np.testing.assert_array_equal(st1.reference_W, GOAL.p_W)
+    near = np.array([GOAL.x_m - 3.0, 0.0, 1.5])
+    st2, _, _ = pl.step(st, _vs(1.0, near - 0.3), _render(near), _qe(1.2, near, (1.0, 0, 0)))
+    assert st2.reference_W[0] > GOAL.x_m + 1.0  # carried beyond the plane
+    np.testing.assert_array_equal(st2.reference_W[1:], GOAL.p_W[1:])
+
+
+def test_arriving_at_cruise_reaches_the_goal_sooner_than_converging_on_it() -> None:
+    on, flown_on, _ = _fly_free(CFG, GOAL)
+    off_cfg = CFG.model_copy(update={"arrival": ArrivalConfig(at_cruise=False)})
+    off, flown_off, _ = _fly_free(off_cfg, GOAL)
+    assert on.outcome is Outcome.SUCCESS and off.outcome is Outcome.SUCCESS
+    t_on, t_off = flown_on[-1][0], flown_off[-1][0]
+    # 12 m at 1.5 m/s: the LQR slows from 2.8 m out, a stop from 0.6 m
+    assert t_on < t_off - 0.5
+    # flown at cruise to within a stop's distance of the plane
+    fast = [p[0] for t, p, v in flown_on if np.linalg.norm(v) >= 0.95 * CFG.limits.v_max_m_s]
+    assert max(fast) > GOAL.x_m - 1.0
+    fast_off = [p[0] for t, p, v in flown_off if np.linalg.norm(v) >= 0.95 * CFG.limits.v_max_m_s]
+    assert max(fast_off) < GOAL.x_m - 1.5
+    # both end at rest on or past the plane, and the stop is not an overshoot
+    for flown in (flown_on, flown_off):
+        assert GOAL.x_m - CFG.goal_tolerance_m <= flown[-1][1][0] <= GOAL.x_m + 1.0
