@@ -408,6 +408,13 @@ class RouteConfig(_Model):
     replan_s: PosFloat = 0.5
     # the aim point is at most this far along the route
     lookahead_m: PosFloat = 6.0
+    # the GOAL law's reference is carried this far beyond the route's aim (a corner
+    # of the route to pass), on the line to it. Converging on the aim itself, the
+    # law slows in proportion to the distance left (an e-fold about every 1.9 s at
+    # the thesis's Q and R). Carried 1 m, from 1-6 m back it comes within
+    # goal_tolerance_m of the aim, where the route is found again, 0.5-1.1 s
+    # sooner and at twice the speed (0.7-1.1 m/s against 0.3-0.6). 0: converge
+    corner_carry_m: NonNegFloat = 1.0
     # where on the goal plane the route may end: each metre from the goal line costs
     # this many metres of route
     lateral_weight: NonNegFloat = 0.5

@@ -381,6 +381,8 @@ class HybridPlanner:
             cfg.limits.v_max_m_s * float(law.k_v[0]) / float(law.k_p[0]) if cfg.arrival.at_cruise else 0.0
         )
         self._rollout_reach_m = cfg.limits.v_max_m_s * (cfg.t_h_s + cfg.t_safety_s)
+        # ... and beyond a route's aim, on the line to it
+        self._corner_m = cfg.route.corner_carry_m
         self.P = {
             Mode.GOAL: lyapunov_matrix(self.design.goal.A_cl, self.design.goal.Q),
             Mode.ESCAPE: lyapunov_matrix(self.design.escape.A_cl, self.design.escape.Q),
@@ -722,16 +724,30 @@ class HybridPlanner:
         return state.route.aim_W if state.route is not None else state.goal.p_W
 
     def _carried(self, state: HybridState, p0_W: NDArray[np.float64], aim_W: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``aim_W`` as the GOAL law flies it from ``p0_W`` (``arrival.at_cruise``).
+        """``aim_W`` as the GOAL law flies it from ``p0_W``.
 
-        Toward the goal (no route, or one in straight sight of it), once the plane
-        is near enough for the law to slow within a rollout, the reference is
-        carried ``v_max k_v / k_p`` beyond it along +x, so that the rollouts cross
-        the plane at cruise (:meth:`_arrive` stops them on it). Farther out the law
-        saturates at v_max anyway and the aim is left as it is.
+        The law's command along its error vanishes at v = (k_p / k_v) d, so it slows
+        into its reference. Toward the goal (no route, or one in straight sight of
+        it), once the plane is near enough for the law to slow within a rollout, the
+        reference is carried ``v_max k_v / k_p`` beyond it along +x
+        (``arrival.at_cruise``), so that the rollouts cross the plane at cruise
+        (:meth:`_arrive` stops them on it); farther out the law saturates at v_max
+        anyway and the aim is left as it is. A route's aim (not in sight of the goal)
+        is a corner to pass: it is carried ``route.corner_carry_m`` on, along the
+        line from ``p0_W`` to it, so that the law passes it instead of creeping up to
+        it (the route is found again as the aim is reached).
         """
         route = state.route
-        if self._carry_m <= 0.0 or (route is not None and not route.direct):
+        if route is not None and not route.direct:
+            # a corner of the route: passed, not stopped at (route.corner_carry_m)
+            d = aim_W[:2] - p0_W[:2]
+            n = float(np.linalg.norm(d))
+            if self._corner_m <= 0.0 or n <= self.cfg.goal_tolerance_m:
+                return aim_W  # (at the aim the route is found again at once)
+            out = aim_W.copy()
+            out[:2] += d * (self._corner_m / n)
+            return out
+        if self._carry_m <= 0.0:
             return aim_W
         if state.goal.x_m - float(p0_W[0]) >= self._carry_m + self._rollout_reach_m:
             return aim_W

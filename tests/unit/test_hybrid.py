@@ -558,7 +558,12 @@ def test_blocked_at_rest_the_goal_law_follows_the_route_until_released() -> None
     assert st.route is not None and not st.route.direct and len(planned) == 1
     assert abs(st.route.aim_W[1]) > 1.0 and st.route.aim_W[2] == pytest.approx(GOAL.z_m)
     assert st.mode is Mode.GOAL
-    np.testing.assert_array_equal(st.reference_W, st.route.aim_W)
+    # the aim is a corner to pass, not to stop at: the law aims route.corner_carry_m
+    # beyond it, on the line to it
+    carry = ROUTED.route.corner_carry_m
+    ray = st.route.aim_W[:2] / np.linalg.norm(st.route.aim_W[:2])  # from the vehicle at the origin
+    np.testing.assert_allclose(st.reference_W[:2], st.route.aim_W[:2] + carry * ray)
+    assert st.reference_W[2] == st.route.aim_W[2]
     # release_m closer to the goal: the GOAL law aims at the goal again
     p = (ROUTED.route.release_m + 0.1, 0.0, 1.5)
     st, _, events = pl.step(st, _vs(t + 0.2, p), _render(p), None)
@@ -731,8 +736,8 @@ def test_the_state_update_is_dataclasses_replace_field_for_field() -> None:
 # ---------------------------------------------------------------- arrival at cruise
 
 
-def _fly_free(cfg: PlannerConfig, goal: Goal, p0=(0.0, 0.0, 1.5), t_max: float = 40.0):
-    """Lockstep in free space with a perfect tracker: (state, flown samples (t, p, v), patches)."""
+def _fly_free(cfg: PlannerConfig, goal: Goal, p0=(0.0, 0.0, 1.5), t_max: float = 40.0, boxes=()):
+    """Lockstep with a perfect tracker (free space, or boxes): (state, flown samples (t, p, v), patches)."""
     pl = _planner(cfg)
     p = np.asarray(p0, float)
     st = pl.initial_state(_vs(0.0, p), goal)
@@ -744,7 +749,7 @@ def _fly_free(cfg: PlannerConfig, goal: Goal, p0=(0.0, 0.0, 1.5), t_max: float =
             i = min(int(np.searchsorted(queue.t_s, t)), len(queue) - 1)
             p, v = queue.p_W[i], (queue.v_W[i] if i < len(queue) - 1 else np.zeros(3))
         qe = None if queue is None or queue.t_s[-1] < t else queue.end()
-        st, patch, _ = pl.step(st, _vs(t, p, v), _render(p), qe)
+        st, patch, _ = pl.step(st, _vs(t, p, v), _render(p, boxes=boxes), qe)
         if patch is not None:
             patches.append(patch)
             queue = patch if qe is None else Trajectory.concat([queue, patch])
@@ -806,3 +811,20 @@ def test_arriving_at_cruise_reaches_the_goal_sooner_than_converging_on_it() -> N
     # both end at rest on or past the plane, and the stop is not an overshoot
     for flown in (flown_on, flown_off):
         assert GOAL.x_m - CFG.goal_tolerance_m <= flown[-1][1][0] <= GOAL.x_m + 1.0
+
+
+def test_a_route_corner_is_passed_not_crept_up_to() -> None:
+    pl = _planner(ROUTED)
+    carry = ROUTED.route.corner_carry_m
+    assert carry > 0.0
+    tol = ROUTED.goal_tolerance_m  # within it the route is found again
+    for d0, v0 in ((1.0, 0.0), (1.5, 0.5), (3.0, 1.5), (6.0, 1.5)):
+        aim = np.array([d0, 0.0, 1.5])
+        reached = []
+        for ref in (aim + (carry, 0, 0), aim):
+            r = pl.engine.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (v0, 0, 0), ref, n_steps=600)
+            k = int(np.flatnonzero(np.linalg.norm(r.p_W - aim, axis=1) <= tol)[0])
+            reached.append((r.t_s[k], float(np.linalg.norm(r.v_W[k]))))
+        (t_pass, v_pass), (t_creep, v_creep) = reached
+        assert t_pass < t_creep - 0.3
+        assert v_pass > 1.5 * v_creep and v_pass >= 0.6
