@@ -457,8 +457,10 @@ class ArrivalConfig(_Model):
     the aim point (along +x, through the plane), so that its rollouts cross the
     plane at cruise; a kept patch whose rollout crosses it ends instead at the
     earliest sample from which an S-curve stop (``a_max``, ``j_max``) comes to rest
-    on or past the plane, on the checked rollout, and that stop is flown. The way
-    a route follows is not changed (its aim is a corner to slow into). Off: the
+    on or past the plane, on the checked rollout, and that stop is flown. Only
+    once the plane is near enough for the law to slow within a rollout: farther
+    out the law runs at v_max anyway, and the aim's direction is left as it was
+    (a route's aim is carried by ``route.corner_carry_m`` instead). Off: the
     thesis, the goal aim point converged on.
     """
 
