@@ -72,6 +72,15 @@ law's aim climbs or descends no steeper than that angle; a steeper straight clim
 leaves the vertical field of view just past the near field, and every rollout
 toward the aim would be OUT_OF_VIEW.
 
+Arrival (an extension, ``planner.arrival``, off in the thesis preset): the GOAL
+law slows into its reference in proportion to the distance left, but the goal is a
+plane. Once the plane is near enough for the law to slow within a rollout, the law
+aims beyond it, so that its rollouts cross it at cruise, and the patch whose
+rollout crosses it ends in a stop on the checked rollout, at rest on or past the
+plane, where G(GOAL -> DONE) fires. Likewise a route's aim, a corner of the way, is
+carried ``route.corner_carry_m`` past, on the line to it, and passed, not stopped
+at.
+
 "Stuck" (thesis Fig. 5.13) is no admissible patch, or no progress toward the goal
 (``goal_tolerance_m`` closer, or a route that much shorter), for
 ``stuck_timeout_s``; the outcome becomes STUCK and the planner stops producing
