@@ -103,7 +103,7 @@ from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
 from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
-from app.planning.kernels import s_curve_kernel, trail_pick_kernel
+from app.planning.kernels import trail_pick_kernel
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
@@ -115,6 +115,7 @@ from app.planning.patches import (
     retrace,
     stop_along,
     stop_fits,
+    stop_reach,
     turn_in_place,
     untangle,
 )
@@ -783,21 +784,10 @@ class HybridPlanner:
         if float(P[-1, 0]) < x_g:
             return None
         lim = self.cfg.limits
-        T = self.cfg.t_s_s
-        j = math.inf if lim.j_max_m_s3 is None else float(lim.j_max_m_s3)
-        onset = math.inf if lim.onset_jerk_m_s3 is None else float(lim.onset_jerk_m_s3)
         s_cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))])
         for k in range(0, min(self.engine.n_h, len(P) - 2) + 1):
-            step = P[k + 1] - P[k]
-            norm = float(np.linalg.norm(step))
-            if norm <= 0.0:
-                continue
-            u = step / norm
-            ss, _, _ = s_curve_kernel(
-                max(0.0, float(rollout.v_W[k] @ u)), float(rollout.a_W[k] @ u), T, lim.a_max_m_s2, j, lim.drag_per_s, onset
-            )
-            end = float(s_cum[k]) + (float(ss[-1]) if ss.size else 0.0)
-            if end > float(s_cum[-1]) or float(np.interp(end, s_cum, P[:, 0])) < x_g:
+            stop_m, rest_m = stop_reach(rollout, lim, k, max_boost=1.0)
+            if stop_m > rest_m or float(np.interp(float(s_cum[k]) + stop_m, s_cum, P[:, 0])) < x_g:
                 continue
             yaw_all = np.broadcast_to(np.asarray(yaw, dtype=float), rollout.t_s.shape).copy()
             full = Trajectory(rollout.t_s, P, rollout.v_W, rollout.a_W, yaw_all)

@@ -67,6 +67,7 @@ __all__ = [
     "retrace",
     "stop_along",
     "stop_fits",
+    "stop_reach",
     "turn_in_place",
     "untangle",
 ]
@@ -615,11 +616,26 @@ def _fits(
     onset: float,
 ) -> bool:
     """Whether the S-curve stop (``a_max``, ``j``) from (v0, a0) at ``P[0]`` ends on the polyline ``P``."""
+    stop_m, rest_m = _stop_reach(P, v0_W, a0_W, T, a_max, j, drag, onset)
+    return stop_m <= rest_m
+
+
+def _stop_reach(
+    P: NDArray[np.float64],
+    v0_W: NDArray[np.float64],
+    a0_W: NDArray[np.float64],
+    T: float,
+    a_max: float,
+    j: float,
+    drag: float,
+    onset: float,
+) -> tuple[float, float]:
+    """(length of the S-curve stop from (v0, a0) at ``P[0]``, length of the polyline ``P``), metres."""
     u0, length = polyline_head_kernel(P)
     if not math.isfinite(u0[0]):
-        return True
+        return 0.0, 0.0  # a path that does not move: nothing to stop along
     ss, _, _ = s_curve_kernel(max(0.0, float(v0_W @ u0)), float(a0_W @ u0), T, a_max, j, drag, onset)
-    return ss.size == 0 or ss[-1] <= length
+    return (float(ss[-1]) if ss.size else 0.0), float(length)
 
 
 def stop_fits(path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, max_boost: float = STOP_MAX_BOOST) -> bool:
@@ -631,17 +647,30 @@ def stop_fits(path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, 
     keeps of each rollout no more than the samples from whose last this holds (the
     rest is the checked tail the stop is flown on).
     """
+    stop_m, rest_m = stop_reach(path, limits, start, max_boost)
+    return stop_m <= rest_m
+
+
+def stop_reach(
+    path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, max_boost: float = STOP_MAX_BOOST
+) -> tuple[float, float]:
+    """(length of the stop, length of the rest of ``path``) from its sample ``start``, metres.
+
+    The stop is the one :func:`stop_fits` asks about (``max_boost`` 1: :func:`stop_along`
+    at ``limits`` unboosted), along the path's direction there; from its last sample,
+    0 at rest and inf in motion (nothing is left to stop on).
+    """
     if not 0 <= start < len(path):
-        raise PlanningError(f"stop_fits: start {start} outside the path (0..{len(path) - 1})")
+        raise PlanningError(f"stop: start {start} outside the path (0..{len(path) - 1})")
     if not max_boost >= 1.0:
-        raise PlanningError(f"stop_fits: max_boost must be >= 1, got {max_boost!r}")
+        raise PlanningError(f"stop: max_boost must be >= 1, got {max_boost!r}")
     if start == len(path) - 1:
-        return not bool(np.any(path.v_W[start]))
+        return (math.inf if bool(np.any(path.v_W[start])) else 0.0), 0.0
     T = float(path.t_s[1] - path.t_s[0])
     j = math.inf if limits.j_max_m_s3 is None else float(limits.j_max_m_s3)
     onset = math.inf if limits.onset_jerk_m_s3 is None else float(limits.onset_jerk_m_s3)
     a_lim, j_lim = _boosted(limits.a_max_m_s2, j, max_boost, limits.thrust_budget_m_s2())
-    return _fits(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j_lim, limits.drag_per_s, onset)
+    return _stop_reach(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j_lim, limits.drag_per_s, onset)
 
 
 def _boosted(a_max: float, j: float, boost: float, budget: float) -> tuple[float, float]:

@@ -13,7 +13,7 @@ from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
 from app.perception.memory import PointMemory
 from app.planning.lqr import LawMode, design
-from app.planning.patches import RolloutEngine, check_rollout, check_rollouts, stop_along
+from app.planning.patches import RolloutEngine, check_rollout, check_rollouts, stop_along, stop_fits, stop_reach
 from app.planning.trajectory import Trajectory
 
 CFG = PlannerConfig()
@@ -682,3 +682,18 @@ def test_a_rollout_moving_away_from_a_remembered_point_near_its_start_is_free() 
     seen = PointMemory().add(DepthFrame(depth, 0.0, R, p, CAMERA))
     assert seen.distance(r.p_W[:1], 1.0)[0] < 0.25
     assert check_rollout(CHECKER, now, r, seen).state is CollisionState.FREE
+
+
+def test_stop_reach_is_the_length_stop_along_flies() -> None:
+    # the limits' unboosted stop: what stop_along flies, measured along the path
+    # (a straight path, so that the stop's chords are its arc)
+    lim = LimitsConfig(a_max_m_s2=2.0, j_max_m_s3=4.0, drag_per_s=0.0, onset_jerk_m_s3=None)
+    path = _path(curve=0.0)
+    stop_m, rest_m = stop_reach(path, lim, 0, max_boost=1.0)
+    st = stop_along(path, 2.0, 4.0, max_boost=1.0)
+    arc = np.sum(np.linalg.norm(np.diff(np.vstack([path.p_W[:1], st.p_W]), axis=0), axis=1))
+    assert stop_m == pytest.approx(arc, abs=1e-9)
+    assert rest_m == pytest.approx(np.sum(np.linalg.norm(np.diff(path.p_W, axis=0), axis=1)))
+    assert stop_fits(path, lim, 0, max_boost=1.0) is (stop_m <= rest_m)
+    # from the last sample: nothing left to stop on
+    assert stop_reach(path, lim, len(path) - 1) == (math.inf, 0.0)
