@@ -166,7 +166,11 @@ def identify_loop(
             e = float(np.sum(residuals(x) ** 2))
             if e < best[0]:
                 best = (e, x)
-    fit = least_squares(residuals, best[1], bounds=([0.0, 0.005, 0.0], [5.0, 1.0, 1.0]))
+    # the response is simulated at the record's period and delayed by interpolation,
+    # so it is smooth in (D, tau, d) only at steps well above rounding: a relative
+    # finite-difference step of 1e-4, not least_squares' default of about 1e-8, whose
+    # Jacobian sees the steps of the discretisation and stalls short of the optimum
+    fit = least_squares(residuals, best[1], bounds=([0.0, 0.005, 0.0], [5.0, 1.0, 1.0]), diff_step=1e-4)
     d, tau, delay = (float(v) for v in fit.x)
     rms = math.sqrt(float(np.mean(fit.fun**2)))
     return LoopModel(gains, d, tau, delay, rms)
