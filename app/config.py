@@ -269,7 +269,7 @@ class EscapeConfig(_Model):
         planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
                            margin_steps: 0, margin_planes: 0, exit_when_goal_free: false,
                            backout_m: 0.0, yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0,
-                           face_from_rest_deg: 0.0, near_climb_deg: 0.0}}
+                           face_from_rest_deg: 0.0, near_climb_deg: 0.0, pass_carry_m: 0.0}}
     """
 
     directions: Literal[4, 8] = 8
@@ -333,6 +333,15 @@ class EscapeConfig(_Model):
     # of view (29 deg for 640x360 at 90 deg across), so only about 3 deg keeps the
     # rollout in view; from farther ahead the aim is not moved (0: off, the thesis)
     near_climb_deg: Annotated[float, Field(ge=0.0, le=80.0)] = 3.0
+    # an escape point is a waypoint to pass, not a place to stop: the ESCAPE law's
+    # reference is carried this far beyond it (metres), on the line from where the
+    # escape began, so that the law does not slow into it, and G(ESCAPE -> GOAL)
+    # fires where the planned state passes it (crosses the plane through it normal to
+    # that line) at any speed, or at the carried reference at rest. What is flown
+    # past the point is the checked rollout toward the carried reference, and the
+    # patch cut where it passes keeps its checked tail for a stop (0: stop at the
+    # escape point, the thesis)
+    pass_carry_m: NonNegFloat = 1.0
 
     @classmethod
     def thesis(cls) -> "EscapeConfig":
@@ -350,6 +359,7 @@ class EscapeConfig(_Model):
             yaw_scan_deg=0.0,
             face_from_rest_deg=0.0,
             near_climb_deg=0.0,
+            pass_carry_m=0.0,
         )
 
 

@@ -4,8 +4,8 @@
 #
 # The straight line from the start to the goal plane collides with the field (see
 # worlds/dense_field.yaml); the planner switches to ESCAPE in front of each obstacle
-# and back to GOAL as soon as the checked GOAL rollout is free (or at the escape
-# point at rest). The default escape search (8 directions, 4 planes, ranked toward
+# and back to GOAL as soon as the checked GOAL rollout is free (or where it passes
+# the escape point). The default escape search (8 directions, 4 planes, ranked toward
 # the goal line, with margins and a memory of dead ends) crosses this field; the
 # thesis's 4-direction search gets stuck in it (Fig. 5.13). The heading is part of
 # the plan: the camera turns toward the direction of travel (above 0.3 m/s, at most
@@ -17,14 +17,16 @@
 # steeper than 3 deg (escape.near_climb_deg), so that the rollout stays in the
 # camera's vertical view; a way on from rest that leaves more than 15 deg off the
 # heading is faced first, by a turn in place (escape.face_from_rest_deg). ESCAPE is
-# left at any frame at which the way to the goal is checked free. The goal is
+# left at any frame at which the way to the goal is checked free, and an escape
+# point is passed, not stopped at: the ESCAPE law aims 1 m beyond it and leaves
+# ESCAPE where it passes (escape.pass_carry_m). The goal is
 # reached on or past the plane, at rest: near it the GOAL law aims beyond the plane,
 # so that it is crossed at cruise and stopped on, not crept up to (planner.arrival).
 # To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
 #                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0,
 #                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0, face_from_rest_deg: 0.0,
-#                      near_climb_deg: 0.0},
+#                      near_climb_deg: 0.0, pass_carry_m: 0.0},
 #            point_memory: {enabled: false}, route: {enabled: false}, arrival: {at_cruise: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml

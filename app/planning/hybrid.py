@@ -15,6 +15,9 @@
   - GOAL -> ESCAPE when a collision is predicted in the rollout;
   - ESCAPE -> GOAL at the escape point (within ``goal_tolerance_m``) at about zero
     velocity (speed <= ``stop_speed_m_s``): the thesis's guard;
+  - ESCAPE -> GOAL (an extension, ``escape.pass_carry_m`` > 0) where the planned
+    state passes the escape point, at any speed, or at the carried reference at
+    rest (see "Passing" below);
   - ESCAPE -> GOAL (an extension, ``escape.exit_when_goal_free``): the GOAL rollout
     from the planned state is checked FREE, so the way on to the goal is open and
     the vehicle need not stop at the escape point; that rollout is the patch flown;
@@ -25,7 +28,8 @@
     rollout collides) searches again from the new collision point; an escape point
     whose way collided is remembered for ``escape.memory_s`` as a dead end.
 * R: GOAL -> ESCAPE (and ESCAPE -> ESCAPE) resets the reference to the escape point
-  found by the search of section 3.3 from the colliding sample (among its usable
+  (carried beyond it with ``escape.pass_carry_m``) found by the search of section 3.3
+  from the colliding sample (among its usable
   candidates, in its ranking, the first one whose rollout is FREE too; see
   :mod:`app.perception.escape` for the ranking and margins); ESCAPE -> GOAL resets it
   to the goal aim point (or, while a route is followed, to the route's aim).
@@ -80,6 +84,17 @@ rollout crosses it ends in a stop on the checked rollout, at rest on or past the
 plane, where G(GOAL -> DONE) fires. Likewise a route's aim, a corner of the way, is
 carried ``route.corner_carry_m`` past, on the line to it, and passed, not stopped
 at.
+
+Passing (an extension, ``escape.pass_carry_m``, off in the thesis preset): the
+ESCAPE law, too, slows into its reference, and an escape point is a waypoint round
+an obstacle, not a place to stop. Its reference is the escape point carried
+``pass_carry_m`` beyond it, on the line from the rollout start the escape began at
+(the candidates' rollouts are checked toward their carried points). The patch is
+cut at its first sample past the escape point (across the plane through it normal
+to that line), and that patch keeps its checked tail for a stop as a full one does;
+G(ESCAPE -> GOAL) fires there at any speed, or at the carried reference at rest
+(a rollout that curved past the point's side). A dead end remembered is the escape
+point, not its carried reference.
 
 "Stuck" (thesis Fig. 5.13) is no admissible patch, or no progress toward the goal
 (``goal_tolerance_m`` closer, or a route that much shorter), for
@@ -237,7 +252,8 @@ class HybridState:
     mode : Mode
     goal : Goal
     reference_W : (3,) ndarray
-        Position reference of the active law (goal aim point or escape point), metres.
+        Position reference of the active law (goal aim point, or escape point, carried
+        beyond it with ``escape.pass_carry_m``), metres.
     outcome : Outcome
     escape : EscapeResult or None
         The escape point being flown to (ESCAPE only).
@@ -416,6 +432,50 @@ class HybridPlanner:
             and np.linalg.norm(v_W) <= self.cfg.stop_speed_m_s
         )
 
+    def _escape_done(self, state: HybridState, p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> bool:
+        """G(ESCAPE -> GOAL) at the planned state: the thesis's guard on the reference, or past the escape point."""
+        if self.at_escape_point(state.reference_W, p_W, v_W):
+            return True
+        return bool(self._passed(state, p_W[None, :])[0])
+
+    def _passed(self, state: HybridState, p_W: NDArray[np.float64]) -> NDArray[np.bool_]:
+        """Which of the points ``p_W`` (N, 3) lie past the escape point being passed (all False when none is).
+
+        Past: across the vertical plane through the escape point normal to the
+        horizontal line from it to the carried reference (:meth:`_passing_reference`).
+        """
+        out = np.zeros(p_W.shape[0], dtype=bool)
+        if self.cfg.escape.pass_carry_m <= 0.0 or state.escape is None:
+            return out
+        e = state.escape.point_W
+        u = state.reference_W[:2] - e[:2]
+        n = float(np.linalg.norm(u))
+        if n <= 0.0:
+            return out  # not carried (it began within goal_tolerance_m): the thesis's guard
+        return (p_W[:, :2] - e[:2]) @ (u / n) >= 0.0
+
+    def _passing_reference(self, point_W: NDArray[np.float64], p0_W: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The ESCAPE law's reference for the escape point ``point_W``, from the rollout start ``p0_W``.
+
+        ``point_W`` carried ``escape.pass_carry_m`` beyond it along the line from
+        ``p0_W``; the point itself when that is off or the start lies within
+        ``goal_tolerance_m`` of it (a copy either way). The line is 3-D: carried
+        along the horizontal only, a point above a low obstacle is reached late in
+        the climb (each axis's law runs on its own error), and every rollout toward
+        it meets the obstacle's top.
+        """
+        carry = self.cfg.escape.pass_carry_m
+        d = np.asarray(point_W, dtype=float) - np.asarray(p0_W, dtype=float)
+        n = float(np.linalg.norm(d))
+        out = np.array(point_W, dtype=float)
+        if carry > 0.0 and n > self.cfg.goal_tolerance_m:
+            out += d * (carry / n)
+        return out
+
+    def _escape_point(self, state: HybridState) -> NDArray[np.float64]:
+        """The escape point being flown to (the reference itself when none is held), a copy."""
+        return (state.escape.point_W if state.escape is not None else state.reference_W).copy()
+
     # ------------------------------------------------------------------ Lyapunov
 
     def lyapunov(self, mode: Mode, x_s: NDArray[np.float64], reference_W: NDArray[np.float64]) -> float:
@@ -547,7 +607,7 @@ class HybridPlanner:
             events.append(GoalReached(now, p0.copy()))
             done = _evolve(state, mode=Mode.DONE, outcome=Outcome.SUCCESS, switches=state.switches + 1)
             return done, None, tuple(events)
-        if state.mode is Mode.ESCAPE and self.at_escape_point(state.reference_W, p0, v0):
+        if state.mode is Mode.ESCAPE and self._escape_done(state, p0, v0):
             events.append(self._switch(now, state, Mode.GOAL, x0, aim))
             state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
 
@@ -591,7 +651,7 @@ class HybridPlanner:
                 memory = self._recall(state, now)
                 if state.mode is Mode.ESCAPE and verdicts[-1].state is CollisionState.COLLISION:
                     # the way to this escape point is blocked: remember it as a dead end
-                    memory = memory + ((now, state.reference_W.copy()),)
+                    memory = memory + ((now, self._escape_point(state)),)
                 state = _evolve(state, memory=memory, last_collision_W=q_c.copy())
                 found = self._escape(frame, q_c, t0, p0, v0, state, a0)
             if found is None or (found[1] is None and state.mode is Mode.ESCAPE):
@@ -599,13 +659,13 @@ class HybridPlanner:
                 reason = DiscardReason.NO_ESCAPE if found is None else DiscardReason.COLLISION
                 events.append(PatchDiscarded(now, state.mode, reason))
                 return self._discarded(state, now, t0, events, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
-            esc, escape_rollout = found
+            esc, escape_rollout, ref = found
             # G fired (GOAL -> ESCAPE, or ESCAPE -> ESCAPE); R resets the reference
-            events.append(self._switch(now, state, Mode.ESCAPE, x0, esc.point_W))
+            events.append(self._switch(now, state, Mode.ESCAPE, x0, ref))
             state = _evolve(
                 state,
                 mode=Mode.ESCAPE,
-                reference_W=esc.point_W.copy(),
+                reference_W=ref,
                 escape=esc,
                 switches=state.switches + 1,
             )
@@ -676,8 +736,7 @@ class HybridPlanner:
                 trail_W=_extend_trail(state.trail_W, arrival.p_W),
             )
             return self._stuck_check(state, now, arrival, events)
-        keep = self._keep(state, rollout)
-        held = keep == self.engine.n_h  # a full T_h: its checked tail is held for a stop
+        keep, held = self._keep(state, rollout)
         if held:
             keep = self._stoppable(rollout, keep)
         patch = rollout.patch(keep, yaw)
@@ -950,8 +1009,8 @@ class HybridPlanner:
         v0_W: NDArray[np.float64],
         state: HybridState,
         a0_W: NDArray[np.float64] | None = None,
-    ) -> tuple[EscapeResult, Rollout | None] | None:
-        """The escape point (section 3.3) and, when one is admissible, its rollout.
+    ) -> tuple[EscapeResult, Rollout | None, NDArray[np.float64]] | None:
+        """The escape point (section 3.3), its rollout when one is admissible, and the ESCAPE law's reference.
 
         The candidates of the search are checked in one batch and ranked
         (:func:`~app.perception.escape.rank_candidates`: closest first in the thesis
@@ -960,8 +1019,12 @@ class HybridPlanner:
         the ESCAPE law flies straight at it and may clip the obstacle's corner, so the
         first ``escape.max_rollouts`` FREE candidates are rolled out (the best one
         alone first, the others in one batch check only when it fails) and the first
-        whose whole rollout is FREE wins. When none is, the best FREE candidate is
-        returned with no rollout. None when no candidate is FREE.
+        whose whole rollout is FREE wins. With ``escape.pass_carry_m`` each is rolled
+        out toward its carried reference (:meth:`_passing_reference`), which is the
+        reference returned; falling back to the point itself where that rollout is
+        not FREE was tried and is slower (the law then converges on the point). When
+        none is, the best FREE candidate is returned with no rollout. None when no
+        candidate is FREE.
         """
         ecfg = self.cfg.escape
         pts, dirs, dist = escape_candidates(q_collision_W, ecfg)
@@ -981,13 +1044,14 @@ class HybridPlanner:
             )
 
         tries = free[: ecfg.max_rollouts]
+        refs = {int(k): self._passing_reference(pts[k], p0_W) for k in tries}
         for batch in (tries[:1], tries[1:]):
-            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, pts[k], a0_W=a0_W) for k in batch]
+            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, refs[int(k)], a0_W=a0_W) for k in batch]
             verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
             for k, rollout, verdict in zip(batch, rollouts, verdicts):
                 if verdict.state is CollisionState.FREE:
-                    return result(int(k)), rollout
-        return result(int(free[0])), None
+                    return result(int(k)), rollout, refs[int(k)]
+        return result(int(free[0])), None, self._passing_reference(pts[int(free[0])], p0_W)
 
     def _stoppable(self, rollout: Rollout, keep: int) -> int:
         """``keep`` cut back to the last sample from which a stop ends on the rest of the rollout.
@@ -1011,8 +1075,13 @@ class HybridPlanner:
                 hi = mid - 1
         return best
 
-    def _keep(self, state: HybridState, rollout: Rollout) -> int:
-        """Samples of the rollout to keep: T_h, cut at the first exit-guard sample."""
+    def _keep(self, state: HybridState, rollout: Rollout) -> tuple[int, bool]:
+        """(samples of the rollout to keep, whether its checked tail is held for a stop).
+
+        T_h, cut at the first exit-guard sample; the tail is held after a full T_h,
+        and after a cut where the rollout passes its escape point (:meth:`_passed`),
+        which it does at speed.
+        """
         n_h = self.engine.n_h
         p, v = rollout.p_W[1 : n_h + 1], rollout.v_W[1 : n_h + 1]
         slow = np.einsum("ij,ij->i", v, v) <= self.cfg.stop_speed_m_s**2
@@ -1022,7 +1091,12 @@ class HybridPlanner:
             d = p - state.reference_W
             there = np.einsum("ij,ij->i", d, d) <= self.cfg.goal_tolerance_m**2
         hits = np.flatnonzero(slow & there)
-        return int(hits[0]) + 1 if hits.size else n_h
+        keep = int(hits[0]) + 1 if hits.size else n_h
+        if state.mode is Mode.ESCAPE:
+            passed = np.flatnonzero(self._passed(state, p[:keep]))
+            if passed.size:
+                return int(passed[0]) + 1, True
+        return keep, keep == n_h
 
     def _discarded(
         self,
@@ -1166,7 +1240,7 @@ class HybridPlanner:
         )
         memory = self._recall(state, now)
         if state.mode is Mode.ESCAPE:
-            memory = memory + ((now, state.reference_W.copy()),)
+            memory = memory + ((now, self._escape_point(state)),)
         events.append(BackedOut(now, state.mode, path[-1].copy(), length))
         # the trail up to the back-out's end stays (a further back-out continues it)
         new_trail = trail[: i_near - int(q[-1]) + 2]

@@ -21,6 +21,7 @@ from app.config import (
 from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionState
+from app.perception.escape import EscapeDirection, EscapeResult
 from app.planning.hybrid import BackedOut, FaceTurn, HybridPlanner, RoutePlanned, YawScan
 from app.planning.lqr import LawMode
 from app.planning.patches import check_rollout, stop_along, stop_fits
@@ -47,6 +48,10 @@ CAMERA = CameraModel.from_config(CameraConfig(width_px=320, height_px=180))
 FIXED = EscapeConfig(yaw_follow_speed_m_s=0.0, yaw_scan_deg=0.0)
 NO_ROUTE = RouteConfig(enabled=False)
 CFG = PlannerConfig(escape=FIXED, route=NO_ROUTE)
+# ... converging on its escape points, as the thesis does: the scenes below with a
+# box close ahead at speed have no admissible rollout toward a point carried on
+# (escape.pass_carry_m; tested at the end)
+STILL = PlannerConfig(escape=FIXED.model_copy(update={"pass_carry_m": 0.0}), route=NO_ROUTE)
 # the thesis's automaton: ESCAPE is left only at the escape point at rest
 THESIS = PlannerConfig(escape=EscapeConfig.thesis(), route=NO_ROUTE, arrival=ArrivalConfig(at_cruise=False))
 GOAL = Goal(12.0, 0.0, 1.5)
@@ -194,7 +199,7 @@ def test_escape_guard_fires_exactly_at_the_escape_point_at_rest(offset, speed: f
 
 
 def test_predicted_collision_switches_to_escape_with_the_lyapunov_difference() -> None:
-    pl = _planner()
+    pl = _planner(STILL)
     st = pl.initial_state(_vs(0.0), GOAL)
     p0, v0 = np.array([0.5, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
     frame = _render((0, 0, 1.5), boxes=[((3.0, 0.0, 1.5), (0.5, 1.0, 4.0))])
@@ -225,7 +230,7 @@ def test_predicted_collision_switches_to_escape_with_the_lyapunov_difference() -
 @pytest.mark.parametrize("blocked", [False, True])
 def test_escape_is_left_for_goal_when_the_goal_rollout_is_free(blocked: bool) -> None:
     # far from its escape point and moving: only the path form of the guard can fire
-    pl = _planner()
+    pl = _planner(STILL)
     point = np.array([3.0, 1.0, 1.5])
     st = _escape_state(pl, point)
     p, v = np.array([0.5, 0.0, 1.5]), np.array([1.0, 0.0, 0.0])
@@ -643,7 +648,7 @@ def test_escape_is_left_mid_patch_when_the_goal_rollout_from_the_queue_is_free(c
     # G(ESCAPE -> GOAL) is checked at every frame: from the queued ESCAPE patch's
     # sample a replan lead ahead, whose rest the GOAL patch then replaces (no point
     # memory: the box is gone from the second frame, as if it had been a glimpse)
-    cfg = (THESIS if case == "thesis" else CFG).model_copy(update={"point_memory": PointMemoryConfig(enabled=False)})
+    cfg = (THESIS if case == "thesis" else STILL).model_copy(update={"point_memory": PointMemoryConfig(enabled=False)})
     pl = _planner(cfg)
     p, v = np.array([0.5, 0.0, 1.5]), np.array([1.0, 0.0, 0.0])
     box = [((2.6, 0.0, 1.5), (0.5, 1.0, 4.0))]
@@ -828,3 +833,104 @@ def test_a_route_corner_is_passed_not_crept_up_to() -> None:
         (t_pass, v_pass), (t_creep, v_creep) = reached
         assert t_pass < t_creep - 0.3
         assert v_pass > 1.5 * v_creep and v_pass >= 0.6
+
+
+# an escape point passed, not stopped at (escape.pass_carry_m); the way to the goal
+# left closed (exit_when_goal_free off), so that only the passing guard can fire
+PASSING = PlannerConfig(escape=FIXED.model_copy(update={"exit_when_goal_free": False}), route=NO_ROUTE)
+
+
+def _escaping(pl: HybridPlanner, point, p0):
+    st = pl.initial_state(_vs(0.0), GOAL)
+    esc = EscapeResult(point_W=np.asarray(point, float), direction=EscapeDirection.LEFT, distance_m=0.5, checked=1)
+    return replace(st, mode=Mode.ESCAPE, reference_W=pl._passing_reference(esc.point_W, np.asarray(p0, float)), escape=esc)
+
+
+def test_the_escape_reference_is_the_point_carried_beyond_it_on_the_line_from_the_start() -> None:
+    pl = _planner()
+    carry = pl.cfg.escape.pass_carry_m
+    assert carry > 0.0
+    p0, point = np.array([0.5, 0.0, 1.5]), np.array([3.0, 1.0, 1.9])
+    ref = pl._passing_reference(point, p0)
+    d = point - p0
+    np.testing.assert_allclose(ref, point + carry * d / np.linalg.norm(d))  # on the 3-D line, climbing on
+    # within goal_tolerance_m of the point, and in the thesis preset, the point itself
+    near = point + np.array([0.0, pl.cfg.goal_tolerance_m - 1e-6, 0.0])
+    np.testing.assert_array_equal(pl._passing_reference(point, near), point)
+    np.testing.assert_array_equal(_planner(THESIS)._passing_reference(point, p0), point)
+    # a GOAL -> ESCAPE switch resets the law to it, the switch's V_2 is taken there,
+    # and the patch flown is the checked rollout toward it
+    frame = _render((0, 0, 1.5), boxes=[((2.6, 0.0, 1.5), (0.5, 1.0, 4.0))])
+    v0 = np.array([0.5, 0.0, 0.0])
+    st2, patch, events = pl.step(pl.initial_state(_vs(0.0), GOAL), _vs(1.0), frame, _qe(1.2, p0, v0))
+    assert st2.mode is Mode.ESCAPE and patch is not None
+    np.testing.assert_allclose(st2.reference_W, pl._passing_reference(st2.escape.point_W, p0))
+    assert np.linalg.norm(st2.reference_W - st2.escape.point_W) == pytest.approx(carry)
+    sw = next(e for e in events if isinstance(e, ModeSwitch))
+    np.testing.assert_allclose(sw.reference_W, st2.reference_W)
+    r = pl.engine.rollout(LawMode.ESCAPE, 1.2, p0, v0, st2.reference_W, a0_W=np.zeros(3))
+    np.testing.assert_allclose(patch.p_W, r.p_W[1 : len(patch) + 1])
+    assert check_rollout(pl.checker, frame, r, st2.seen, st2.seen_map).state is CollisionState.FREE
+
+
+def test_an_escape_point_is_passed_at_speed_and_left_there() -> None:
+    p0, v0 = np.array([0.5, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
+    point = np.array([1.6, 0.4, 1.5])
+    pl = _planner(PASSING)
+    st = _escaping(pl, point, p0)
+    st1, patch, events = pl.step(st, _vs(1.0, p0 - 0.3), _render(p0), _qe(1.2, p0, v0))
+    assert patch is not None and st1.mode is Mode.ESCAPE
+    # cut at its first sample past the point (across the plane normal to the line from p0)
+    u = (point[:2] - p0[:2]) / np.linalg.norm(point[:2] - p0[:2])
+    ahead = (patch.p_W[:, :2] - point[:2]) @ u
+    assert ahead[-1] >= 0.0 and np.all(ahead[:-1] < 0.0)
+    assert len(patch) < pl.engine.n_h
+    # at speed, so its checked tail is held for a stop, from where the patch ends
+    assert np.linalg.norm(patch.v_W[-1]) > 2 * PASSING.stop_speed_m_s
+    assert st1.tail is not None and st1.tail.t_s[0] == pytest.approx(patch.t_s[-1])
+    np.testing.assert_allclose(st1.tail.p_W[0], patch.p_W[-1])
+    # the next step leaves ESCAPE there, at speed
+    end = patch.end()
+    st2, _, events = pl.step(st1, _vs(end.t_s - 0.2, end.p_W - 0.2 * end.v_W, end.v_W), _render(end.p_W), end)
+    sw = [e for e in events if isinstance(e, ModeSwitch) and (e.source, e.target) == (Mode.ESCAPE, Mode.GOAL)]
+    assert len(sw) == 1 and np.linalg.norm(sw[0].x_s[1::2]) > 2 * PASSING.stop_speed_m_s
+    # without the carry the law slows into the point: a full T_h, still short of it, no switch
+    still = PASSING.model_copy(update={"escape": PASSING.escape.model_copy(update={"pass_carry_m": 0.0})})
+    pl0 = _planner(still)
+    st0 = replace(_escaping(pl0, point, p0), reference_W=point.copy())
+    st1, patch, events = pl0.step(st0, _vs(1.0, p0 - 0.3), _render(p0), _qe(1.2, p0, v0))
+    assert patch is not None and len(patch) == pl0.engine.n_h
+    assert not any(isinstance(e, ModeSwitch) for e in events)
+
+
+def test_a_rollout_that_curved_past_the_side_of_the_point_leaves_escape_at_its_reference_at_rest() -> None:
+    pl = _planner(PASSING)
+    p0, point = np.array([0.5, 0.0, 1.5]), np.array([3.0, 1.0, 1.5])
+    st = _escaping(pl, point, p0)
+    ref = st.reference_W
+    # at rest at the carried reference: past the point anyway, and the thesis's guard
+    at = ref + np.array([0.0, 0.1, 0.0])
+    st1, _, events = pl.step(st, _vs(5.0, at), _render(at), _qe(5.0, at))
+    assert st1.mode is Mode.GOAL and any(isinstance(e, ModeSwitch) for e in events)
+    # short of the point, moving: nothing fires
+    short = point - np.array([0.4, 0.0, 0.0])
+    st2, _, events = pl.step(st, _vs(5.0, short), _render(short), _qe(5.0, short, (1.0, 0.0, 0.0)))
+    assert st2.mode is Mode.ESCAPE and not any(isinstance(e, ModeSwitch) for e in events)
+
+
+def test_a_flight_round_a_box_passes_its_escape_points_sooner_than_stopping_at_them() -> None:
+    boxes = [((5.0, 0.0, 1.5), (0.6, 0.6, 4.0))]
+    goal = Goal(12.0, 0.0, 1.5)
+    runs = {}
+    for carry in (PASSING.escape.pass_carry_m, 0.0):
+        cfg = PASSING.model_copy(update={"escape": PASSING.escape.model_copy(update={"pass_carry_m": carry})})
+        st, flown, _ = _fly_free(cfg, goal, boxes=boxes)
+        assert st.outcome is Outcome.SUCCESS
+        runs[carry] = flown
+    passing, stopping = runs[PASSING.escape.pass_carry_m], runs[0.0]
+    assert passing[-1][0] < stopping[-1][0] - 0.5
+    # past the box it never came to rest on the way (the stopping flight does)
+    def slowest_between(flown, x0, x1):
+        return min(np.linalg.norm(v) for t, p, v in flown if x0 < p[0] < x1)
+    assert slowest_between(passing, 2.0, 7.0) > 1.0
+    assert slowest_between(stopping, 2.0, 7.0) <= PASSING.stop_speed_m_s
