@@ -590,7 +590,8 @@ def stop_along(
 
     def fits(k: int) -> bool:
         """A stop from sample k at a_max ends on the rest of the path."""
-        return _fits(path.p_W[k:], path.v_W[k], path.a_W[k], T, a_max_m_s2, j, shape[0], shape[1])
+        stop_m, rest_m = _stop_reach(path.p_W[k:], path.v_W[k], path.a_W[k], T, a_max_m_s2, j, shape[0], shape[1])
+        return stop_m <= rest_m
 
     if latest and len(path) > 2:
         lo, hi, best = 1, len(path) - 2, 0
@@ -603,21 +604,6 @@ def stop_along(
         if best > 0:
             return Trajectory.concat([path.slice(1, best + 1), _stop_from(path.slice(best), T, a_max_m_s2, j, max_boost, shape)])
     return _stop_from(path, T, a_max_m_s2, j, max_boost, shape)
-
-
-def _fits(
-    P: NDArray[np.float64],
-    v0_W: NDArray[np.float64],
-    a0_W: NDArray[np.float64],
-    T: float,
-    a_max: float,
-    j: float,
-    drag: float,
-    onset: float,
-) -> bool:
-    """Whether the S-curve stop (``a_max``, ``j``) from (v0, a0) at ``P[0]`` ends on the polyline ``P``."""
-    stop_m, rest_m = _stop_reach(P, v0_W, a0_W, T, a_max, j, drag, onset)
-    return stop_m <= rest_m
 
 
 def _stop_reach(
