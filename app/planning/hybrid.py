@@ -1051,7 +1051,7 @@ class HybridPlanner:
             for k, rollout, verdict in zip(batch, rollouts, verdicts):
                 if verdict.state is CollisionState.FREE:
                     return result(int(k)), rollout, refs[int(k)]
-        return result(int(free[0])), None, self._passing_reference(pts[int(free[0])], p0_W)
+        return result(int(free[0])), None, refs[int(free[0])]
 
     def _stoppable(self, rollout: Rollout, keep: int) -> int:
         """``keep`` cut back to the last sample from which a stop ends on the rest of the rollout.
