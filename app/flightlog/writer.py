@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from enum import Enum
 from pathlib import Path
 from typing import Any, Mapping
@@ -74,6 +75,9 @@ class FlightLogWriter:
     flush_every : int
         Records between flushes to the OS.
 
+    Records may come from several threads (the setpoint streamer has its own): each
+    is written whole, under one lock.
+
     Raises
     ------
     FlightLogError
@@ -92,6 +96,7 @@ class FlightLogWriter:
         except OSError as err:
             raise FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}") from None
         self.flush_every = max(1, int(flush_every))
+        self._lock = threading.Lock()
         self.records = 0
         self._since_flush = 0
         self.closed = False
@@ -106,31 +111,43 @@ class FlightLogWriter:
         FlightLogError
             The writer is closed, or a field cannot be represented in JSON.
         """
-        if self.closed:
-            raise FlightLogError("flight log is closed")
         rec = {"t_s": to_jsonable(float(t_s)), "type": str(type_)}
         for key, value in fields.items():
             rec[key] = to_jsonable(value)
-        try:
-            self._file.write(json.dumps(rec, separators=(",", ":")) + "\n")
-        except OSError as err:
-            raise FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}") from None
-        self.records += 1
-        self._since_flush += 1
-        if self._since_flush >= self.flush_every:
-            self.flush()
+        line = json.dumps(rec, separators=(",", ":")) + "\n"
+        with self._lock:
+            if self.closed:
+                raise FlightLogError("flight log is closed")
+            try:
+                self._file.write(line)
+                self.records += 1
+                self._since_flush += 1
+                if self._since_flush >= self.flush_every:
+                    self._flush()
+            except OSError as err:
+                raise FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}") from None
 
     def flush(self) -> None:
+        with self._lock:
+            try:
+                self._flush()
+            except OSError as err:
+                raise FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}") from None
+
+    def _flush(self) -> None:
         if not self.closed:
             self._file.flush()
             self._since_flush = 0
 
     def close(self) -> None:
         """Flush and close; safe to call twice."""
-        if not self.closed:
-            self._file.flush()
-            self._file.close()
-            self.closed = True
+        with self._lock:
+            if not self.closed:
+                try:
+                    self._file.flush()
+                finally:
+                    self._file.close()
+                    self.closed = True
 
     def __enter__(self) -> "FlightLogWriter":
         return self

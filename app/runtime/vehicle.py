@@ -46,6 +46,7 @@ from mavsdk.logging import log_subscribe as _mavsdk_log_subscribe
 
 from app.errors import VehicleError
 from app.frames import flu_to_ned, ned_to_flu, yaw_flu_to_ned_deg
+from app.runtime.realtime import library_threads, make_realtime, native_thread_ids
 from app.state import FlightMode, LandedState, VehicleState
 
 __all__ = ["DEFAULT_URL", "MavsdkVehicle", "R_WB_from_quaternion_ned"]
@@ -186,6 +187,8 @@ class MavsdkVehicle:
         self._last_heard_s = -math.inf
         self._have_position = False
         self.setpoints_sent = 0
+        # libmavsdk's native threads (one of them puts each setpoint on the wire)
+        self.library_thread_ids: frozenset[int] = frozenset()
 
     # ------------------------------------------------------------------ state
 
@@ -314,6 +317,7 @@ class MavsdkVehicle:
         if self._mavsdk is not None:
             return
         _mavsdk_log_subscribe(_route_mavsdk_log)
+        threads_before = native_thread_ids()
         try:
             self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
             await self._mavsdk.add_any_connection(self.url)
@@ -328,6 +332,7 @@ class MavsdkVehicle:
                 " (is PX4 or `depthpilot sim` running and sending to this port?)"
             )
         self._system = system
+        self.library_thread_ids = frozenset(library_threads(threads_before))
         self._action = ActionAsync(system)
         self._offboard = OffboardAsync(system)
         self._telemetry = TelemetryAsync(system)
@@ -432,6 +437,29 @@ class MavsdkVehicle:
             ),
             self.takeoff_timeout_s,
         )
+
+    def make_link_realtime(self, priority: int) -> str | None:
+        """Run libmavsdk's threads under SCHED_FIFO (:mod:`app.runtime.realtime`).
+
+        Call after :meth:`connect`. Returns None when done, else why not.
+        """
+        if not self.library_thread_ids:
+            return "no MAVSDK threads found (not connected, or no /proc)"
+        for tid in sorted(self.library_thread_ids):
+            why = make_realtime(priority, tid)
+            if why is not None:
+                return why
+        return None
+
+    def send_setpoint_now(self, p_W: ArrayLike, v_W: ArrayLike, a_W: ArrayLike, yaw_rad: float) -> None:
+        """Send one p+v+a setpoint (F_W) from any thread; the streamer's thread calls this.
+
+        Raises
+        ------
+        VehicleError
+            Not connected, a non-finite value, or MAVSDK refused it.
+        """
+        self._send_now(p_W, v_W, a_W, yaw_rad)
 
     def _send_now(self, p_W: ArrayLike, v_W: ArrayLike, a_W: ArrayLike, yaw_rad: float) -> None:
         _, offboard, _ = self._require()
@@ -625,4 +653,5 @@ class MavsdkVehicle:
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None
+        self.library_thread_ids = frozenset()
         self._connected = False

@@ -109,3 +109,24 @@ def test_plot_command_prints_the_files_and_fails_cleanly_on_a_missing_run(tmp_pa
     assert main(["plot", str(tmp_path / "nope")]) == 1
     err = capsys.readouterr().err
     assert err.startswith("depthpilot: ") and "no such run directory" in err and "Traceback" not in err
+
+
+def test_records_from_several_threads_are_each_written_whole(tmp_path):
+    import threading
+
+    w = FlightLogWriter(tmp_path / "run", {}, flush_every=3)
+
+    def write(source: str) -> None:
+        for i in range(500):
+            w.setpoint(float(i), [i, 0.0, 1.5], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.0, source=source)
+
+    threads = [threading.Thread(target=write, args=(name,)) for name in ("plan", "brake", "hold")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    w.close()
+    log = read_run(tmp_path / "run")  # a malformed line would raise here
+    assert log.truncated_lines == 0
+    assert len(log.of("setpoint")) == 1500 == w.records
+    assert {r["source"] for r in log.of("setpoint")} == {"plan", "brake", "hold"}
