@@ -21,7 +21,12 @@ __all__ = ["SetpointSink", "VehicleLink", "DepthSource", "DepthStats"]
 
 @runtime_checkable
 class SetpointSink(Protocol):
-    """Anything that takes one p+v+a setpoint (what the streamer needs)."""
+    """Anything that takes one p+v+a setpoint (what the streamer needs).
+
+    A sink that can also be fed from any thread, synchronously, offers
+    ``send_setpoint_now(p_W, v_W, a_W, yaw_rad)`` besides (the MAVSDK vehicle does);
+    the streamer then ticks in a thread of its own.
+    """
 
     async def send_setpoint(
         self,

@@ -1,8 +1,10 @@
 """The setpoint streamer: one p+v+a setpoint every T_s, never a stale one.
 
 The planner appends collision-checked patches to a :class:`TrajectoryQueue` (the
-q_d^k of the thesis); the :class:`SetpointStreamer` coroutine wakes on drift-free
-deadlines ``t_k = t_0 + k T_s`` and sends the sample due at ``t_k``. When the queue
+q_d^k of the thesis); the :class:`SetpointStreamer` wakes on drift-free deadlines
+``t_k = t_0 + k T_s`` and sends the sample due at ``t_k``: as a coroutine of the event
+loop, or (``in_thread``, what the MAVSDK vehicle gets) in a thread of its own, at
+real-time priority where the system grants it (:mod:`app.runtime.realtime`). When the queue
 has no sample due (planning is late, or there is no safe plan) it brakes: a straight
 deceleration at ``a_max`` from the last sent velocity to rest, then a hold at the
 stopping point, all sent as p+v+a setpoints, continuous with the last sent one. It
@@ -17,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import inspect
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from enum import Enum
@@ -29,6 +32,7 @@ from app.errors import SetpointError, VehicleError
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.runtime.geofence import Geofence
 from app.runtime.protocols import SetpointSink
+from app.runtime.realtime import make_realtime
 
 __all__ = [
     "hold_sample",
@@ -68,15 +72,20 @@ class TrajectoryQueue:
     after its first sample (a new plan from a given time supersedes the old one from
     that time on) and is appended after the rest: pushing at the end is the thesis's
     receding horizon, pushing earlier is a re-plan.
+
+    Safe to share between the event loop and the streamer's thread: every method
+    holds one lock, briefly.
     """
 
     def __init__(self) -> None:
+        self._lock = threading.Lock()
         self._traj: Trajectory | None = None
         self._next = 0  # index of the first sample not yet popped
         self.dropped = 0  # samples removed without ever being sent
 
     def __len__(self) -> int:
-        return 0 if self._traj is None else len(self._traj) - self._next
+        with self._lock:
+            return 0 if self._traj is None else len(self._traj) - self._next
 
     def push(self, patch: Trajectory) -> None:
         """Append a checked patch (F_W; ``patch.t_s`` on the streamer clock).
@@ -93,6 +102,10 @@ class TrajectoryQueue:
                 raise SetpointError(f"trajectory patch has non-finite {name}")
         if len(patch) > 1 and not (np.diff(patch.t_s) > 0).all():
             raise SetpointError("trajectory patch times must be strictly increasing")
+        with self._lock:
+            self._push(patch)
+
+    def _push(self, patch: Trajectory) -> None:
         if self._traj is None or self._next >= len(self._traj):
             self._traj, self._next = patch, 0
             return
@@ -103,20 +116,23 @@ class TrajectoryQueue:
 
     def clear(self) -> None:
         """Forget every queued sample (abort: the streamer then brakes)."""
-        self.dropped += len(self)
-        self._traj, self._next = None, 0
+        with self._lock:
+            self.dropped += 0 if self._traj is None else len(self._traj) - self._next
+            self._traj, self._next = None, 0
 
     def end_sample(self) -> TrajectorySample | None:
         """The last queued sample: where the next patch should start, or None."""
-        if self._traj is None or self._next >= len(self._traj):
-            return None
-        return self._sample(len(self._traj) - 1)
+        with self._lock:
+            if self._traj is None or self._next >= len(self._traj):
+                return None
+            return self._sample(len(self._traj) - 1)
 
     def peek_t_s(self) -> float | None:
         """Due time of the next queued sample, or None if empty."""
-        if self._traj is None or self._next >= len(self._traj):
-            return None
-        return float(self._traj.t_s[self._next])
+        with self._lock:
+            if self._traj is None or self._next >= len(self._traj):
+                return None
+            return float(self._traj.t_s[self._next])
 
     def pop_due(self, t_s: float, half_window_s: float) -> TrajectorySample | None:
         """Pop the sample due at ``t_s``; drop the samples whose time has passed.
@@ -127,6 +143,10 @@ class TrajectoryQueue:
         samples stay queued. Returns None when no sample is due (the queue ran dry,
         or the next patch starts later): the caller must brake.
         """
+        with self._lock:
+            return self._pop_due(t_s, half_window_s)
+
+    def _pop_due(self, t_s: float, half_window_s: float) -> TrajectorySample | None:
         traj = self._traj
         if traj is None:
             return None
@@ -264,7 +284,7 @@ class SetpointStreamer:
     spin_s : float, optional
         Busy-wait the last ``spin_s`` seconds before each deadline instead of
         sleeping, trading CPU for timer precision (asyncio's timers are good to
-        about 1 ms); 0 disables.
+        about 1 ms); 0 disables. Event-loop streamer only.
     max_send_failures : int, optional
         Consecutive failed sends after which :meth:`run` raises VehicleError.
     history : int, optional
@@ -274,6 +294,18 @@ class SetpointStreamer:
     fence : Geofence, optional
         Every setpoint is clipped into it just before it is sent
         (:mod:`app.runtime.geofence`): no setpoint outside it is ever sent.
+    in_thread : bool, optional
+        Tick in a thread of its own instead of the event loop: the deadlines are then
+        kept to the kernel timer's precision (tens of microseconds, where asyncio's
+        selector wakes on whole milliseconds) and nothing the loop does (depth
+        decoding, telemetry callbacks, the planner's replies) delays a setpoint. The
+        sink must then have ``send_setpoint_now`` (synchronous, callable from any
+        thread), and ``clock`` must be ``time.monotonic``, the clock the thread
+        sleeps on.
+    realtime_priority : int, optional
+        With ``in_thread``: run that thread under SCHED_FIFO at this priority
+        (:mod:`app.runtime.realtime`); when the system refuses, the thread runs
+        time-shared and :attr:`realtime_error` says why.
     """
 
     def __init__(
@@ -289,6 +321,8 @@ class SetpointStreamer:
         history: int = 200_000,
         keep_records: bool = False,
         fence: Geofence | None = None,
+        in_thread: bool = False,
+        realtime_priority: int | None = None,
     ) -> None:
         if not (np.isfinite(t_s_s) and t_s_s > 0):
             raise SetpointError(f"T_s must be > 0 s, got {t_s_s}")
@@ -300,6 +334,23 @@ class SetpointStreamer:
         if not callable(send):
             raise SetpointError("sink must have send_setpoint or be an async callable")
         self._send: SendFn = send  # type: ignore[assignment]
+        self._send_now: Callable[..., None] | None = None
+        if in_thread:
+            send_now = getattr(sink, "send_setpoint_now", None)
+            if not callable(send_now) or inspect.iscoroutinefunction(send_now):
+                raise SetpointError("a streamer in its own thread needs a sink with a synchronous send_setpoint_now")
+            if clock is not time.monotonic:
+                raise SetpointError("a streamer in its own thread keeps time.monotonic deadlines; no other clock")
+            self._send_now = send_now
+        if in_thread and spin_s > 0:
+            raise SetpointError("spin_s applies to the event-loop streamer; in its own thread it sleeps precisely")
+        if realtime_priority is not None:
+            if not in_thread:
+                raise SetpointError("realtime_priority applies to a streamer in its own thread (in_thread=True)")
+            if not 1 <= int(realtime_priority) <= 99:
+                raise SetpointError(f"realtime_priority must be in 1-99, got {realtime_priority}")
+        self.realtime_priority = None if realtime_priority is None else int(realtime_priority)
+        self.realtime_error: str | None = None  # why the thread runs without it
         self.queue = queue
         self.t_s_s = float(t_s_s)
         self.a_max_m_s2 = float(a_max_m_s2)
@@ -325,6 +376,9 @@ class SetpointStreamer:
         self.last_sent = initial
         self._brake_from = hold_sample(initial.t_s, initial.p_W, initial.yaw_rad)
         self.mode = StreamMode.HOLD
+        if self._send_now is not None:
+            await self._run_in_thread(self._send_now)
+            return
         loop = asyncio.get_running_loop()
         t0 = self._clock()
         k = 0
@@ -333,30 +387,111 @@ class SetpointStreamer:
             deadline = t0 + k * self.t_s_s
             await self._sleep_until(loop, deadline)
             now = self._clock()
-            sample, mode = self._choose(deadline)
-            if self.fence is not None:
-                sample, clipped = self.fence.clip(sample)
-                self.stats.fence_clips += clipped
+            sample, mode = self._due(deadline)
             try:
                 res = self._send(sample.p_W, sample.v_W, sample.a_W, sample.yaw_rad)
                 if inspect.isawaitable(res):
                     await res
                 failures = 0
             except VehicleError as err:
-                failures += 1
-                self.stats.send_errors += 1
-                if failures >= self._max_failures:
-                    raise VehicleError(
-                        f"setpoint stream failed {failures} times in a row: {err}"
-                    ) from None
+                failures = self._failed(failures, err)
             self._account(k, deadline, now, mode, sample)
-            # next deadline on the fixed grid; skip (never burst) deadlines already past
-            k += 1
-            behind = self._clock() - (t0 + k * self.t_s_s)
-            if behind > 0:
-                skip = int(behind // self.t_s_s) + 1
-                self.stats.missed_ticks += skip
-                k += skip
+            k = self._next_tick(t0, k)
+
+    @property
+    def in_thread(self) -> bool:
+        """True if the ticks run in a thread of their own."""
+        return self._send_now is not None
+
+    async def _run_in_thread(self, send: Callable[..., None]) -> None:
+        """Tick in a thread; return (or raise) when it ends; stop it when cancelled.
+
+        The thread has ended before this returns, however it returns: once the
+        streamer task is done, no setpoint of it can follow.
+        """
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[None] = loop.create_future()
+        stop = threading.Event()
+
+        def settle(err: BaseException | None) -> None:
+            if done.done():
+                return
+            if err is None:
+                done.set_result(None)
+            else:
+                done.set_exception(err)
+
+        def main() -> None:
+            err: BaseException | None = None
+            try:
+                self._tick_thread(send, stop)
+            except BaseException as e:  # handed to the awaiting task, raised there
+                err = e
+            try:
+                loop.call_soon_threadsafe(settle, err)
+            except RuntimeError:
+                pass  # the loop has closed: nobody is waiting
+
+        thread = threading.Thread(target=main, name="depthpilot-streamer", daemon=True)
+        thread.start()
+        try:
+            await asyncio.shield(done)
+        finally:
+            stop.set()
+            # why a blocking join: the thread wakes from stop at once and at worst
+            # finishes the one send under way (well under a millisecond)
+            thread.join()
+
+    def _tick_thread(self, send: Callable[..., None], stop: threading.Event) -> None:
+        if self.realtime_priority is not None:
+            self.realtime_error = make_realtime(self.realtime_priority)
+            if self.realtime_error is not None:
+                log.warning("setpoint streamer without real-time priority: %s", self.realtime_error)
+        t0 = self._clock()
+        k = 0
+        failures = 0
+        while True:
+            deadline = t0 + k * self.t_s_s
+            delay = deadline - self._clock()
+            if delay > 0 and stop.wait(delay):
+                return
+            if stop.is_set():
+                return
+            now = self._clock()
+            sample, mode = self._due(deadline)
+            try:
+                send(sample.p_W, sample.v_W, sample.a_W, sample.yaw_rad)
+                failures = 0
+            except VehicleError as err:
+                failures = self._failed(failures, err)
+            self._account(k, deadline, now, mode, sample)
+            k = self._next_tick(t0, k)
+
+    def _due(self, deadline: float) -> tuple[TrajectorySample, StreamMode]:
+        """The setpoint to send at ``deadline``, clipped into the fence, and its mode."""
+        sample, mode = self._choose(deadline)
+        if self.fence is not None:
+            sample, clipped = self.fence.clip(sample)
+            self.stats.fence_clips += clipped
+        return sample, mode
+
+    def _failed(self, failures: int, err: VehicleError) -> int:
+        """Count one failed send; raise VehicleError after too many in a row."""
+        failures += 1
+        self.stats.send_errors += 1
+        if failures >= self._max_failures:
+            raise VehicleError(f"setpoint stream failed {failures} times in a row: {err}") from None
+        return failures
+
+    def _next_tick(self, t0: float, k: int) -> int:
+        """The next deadline's index on the fixed grid; deadlines already past are skipped, never burst."""
+        k += 1
+        behind = self._clock() - (t0 + k * self.t_s_s)
+        if behind > 0:
+            skip = int(behind // self.t_s_s) + 1
+            self.stats.missed_ticks += skip
+            k += skip
+        return k
 
     def _choose(self, t_s: float) -> tuple[TrajectorySample, StreamMode]:
         """The setpoint for the tick at ``t_s`` and its mode; updates braking state."""

@@ -1,11 +1,15 @@
 """The setpoint streamer on a real event loop, with a recording sink.
 
-Bounds are generous: the machine is shared and loaded.
+The behaviour tests run twice: the streamer as a task of the event loop, and in a
+thread of its own (``in_thread``, what the MAVSDK vehicle gets). Bounds are
+generous: the machine is shared and loaded.
 """
 
 from __future__ import annotations
 
 import asyncio
+import os
+import threading
 import time
 
 import numpy as np
@@ -33,8 +37,13 @@ class RecordingSink:
         self.sent: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, float]] = []
         self.fail_times = fail_times
         self.block_once_s = block_once_s
+        self.threads: set[int] = set()
 
     async def send_setpoint(self, p_W, v_W, a_W, yaw_rad) -> None:
+        self.send_setpoint_now(p_W, v_W, a_W, yaw_rad)
+
+    def send_setpoint_now(self, p_W, v_W, a_W, yaw_rad) -> None:
+        self.threads.add(threading.get_native_id())
         if self.fail_times > 0:
             self.fail_times -= 1
             raise VehicleError("link down")
@@ -63,13 +72,22 @@ async def run_for(streamer: SetpointStreamer, initial: TrajectorySample, duratio
         await task
 
 
+@pytest.fixture(params=[False, True], ids=["loop", "thread"])
+def in_thread(request) -> bool:
+    return request.param
+
+
+def make(in_thread: bool, sink, queue: TrajectoryQueue, **kw) -> SetpointStreamer:
+    return SetpointStreamer(sink, queue, T_S, A_MAX, in_thread=in_thread, **kw)
+
+
 def hold0() -> TrajectorySample:
     return hold_sample(time.monotonic(), [0.0, 0.0, 1.5], 0.0)
 
 
-async def test_ticks_follow_a_drift_free_deadline_grid():
+async def test_ticks_follow_a_drift_free_deadline_grid(in_thread):
     sink = RecordingSink()
-    streamer = SetpointStreamer(sink, TrajectoryQueue(), T_S, A_MAX, keep_records=True)
+    streamer = make(in_thread, sink, TrajectoryQueue(), keep_records=True)
     await run_for(streamer, hold0(), 1.0)
     recs = streamer.records
     assert 40 <= len(recs) <= 52
@@ -85,10 +103,10 @@ async def test_ticks_follow_a_drift_free_deadline_grid():
     assert stats["mean_period_ms"] == pytest.approx(T_S * 1e3, rel=0.1)
 
 
-async def test_queued_samples_are_sent_at_their_due_time():
+async def test_queued_samples_are_sent_at_their_due_time(in_thread):
     sink = RecordingSink()
     queue = TrajectoryQueue()
-    streamer = SetpointStreamer(sink, queue, T_S, A_MAX, keep_records=True)
+    streamer = make(in_thread, sink, queue, keep_records=True)
     queue.push(line(time.monotonic() + 0.1, 40, v_x=1.0))
     await run_for(streamer, hold0(), 1.0)
     plan = [r for r in streamer.records if r.mode is StreamMode.PLAN]
@@ -102,10 +120,10 @@ async def test_queued_samples_are_sent_at_their_due_time():
     assert len(sink.sent) == len(streamer.records)
 
 
-async def test_dry_queue_brakes_at_a_max_then_holds_at_the_stopping_point():
+async def test_dry_queue_brakes_at_a_max_then_holds_at_the_stopping_point(in_thread):
     sink = RecordingSink()
     queue = TrajectoryQueue()
-    streamer = SetpointStreamer(sink, queue, T_S, A_MAX, keep_records=True)
+    streamer = make(in_thread, sink, queue, keep_records=True)
     v_x = 1.0
     queue.push(line(time.monotonic() + 0.05, 15, v_x=v_x))
     await run_for(streamer, hold0(), 1.2)
@@ -133,10 +151,10 @@ async def test_dry_queue_brakes_at_a_max_then_holds_at_the_stopping_point():
     assert streamer.stats.brakes == 1
 
 
-async def test_patch_entirely_in_the_past_is_dropped_and_never_flown():
+async def test_patch_entirely_in_the_past_is_dropped_and_never_flown(in_thread):
     sink = RecordingSink()
     queue = TrajectoryQueue()
-    streamer = SetpointStreamer(sink, queue, T_S, A_MAX, keep_records=True)
+    streamer = make(in_thread, sink, queue, keep_records=True)
     old = line(time.monotonic() - 1.0, 20, v_x=1.0, x0=5.0)
     queue.push(old)
     await run_for(streamer, hold0(), 0.3)
@@ -145,10 +163,10 @@ async def test_patch_entirely_in_the_past_is_dropped_and_never_flown():
     assert queue.dropped == 20 and len(queue) == 0
 
 
-async def test_streaming_resumes_when_a_new_patch_arrives_after_a_brake():
+async def test_streaming_resumes_when_a_new_patch_arrives_after_a_brake(in_thread):
     sink = RecordingSink()
     queue = TrajectoryQueue()
-    streamer = SetpointStreamer(sink, queue, T_S, A_MAX, keep_records=True)
+    streamer = make(in_thread, sink, queue, keep_records=True)
     task = asyncio.create_task(streamer.run(hold0()))
     queue.push(line(time.monotonic() + 0.02, 5, v_x=0.5))
     await asyncio.sleep(0.3)
@@ -161,9 +179,9 @@ async def test_streaming_resumes_when_a_new_patch_arrives_after_a_brake():
         await task
 
 
-async def test_blocked_loop_skips_missed_deadlines_instead_of_bursting():
+async def test_a_stall_skips_missed_deadlines_instead_of_bursting(in_thread):
     sink = RecordingSink(block_once_s=0.12)
-    streamer = SetpointStreamer(sink, TrajectoryQueue(), T_S, A_MAX, keep_records=True)
+    streamer = make(in_thread, sink, TrajectoryQueue(), keep_records=True)
     await run_for(streamer, hold0(), 0.6)
     assert streamer.stats.missed_ticks >= 4
     times = np.array([t for t, *_ in sink.sent])
@@ -177,16 +195,16 @@ async def test_blocked_loop_skips_missed_deadlines_instead_of_bursting():
         assert r.deadline_s == pytest.approx(t0 + r.k * T_S, abs=1e-9)
 
 
-async def test_persistent_send_failures_raise_vehicle_error():
+async def test_persistent_send_failures_raise_vehicle_error(in_thread):
     sink = RecordingSink(fail_times=100)
-    streamer = SetpointStreamer(sink, TrajectoryQueue(), T_S, A_MAX, max_send_failures=5)
+    streamer = make(in_thread, sink, TrajectoryQueue(), max_send_failures=5)
     with pytest.raises(VehicleError, match="5 times in a row"):
         await asyncio.wait_for(streamer.run(hold0()), timeout=2.0)
 
 
-async def test_a_few_send_failures_are_counted_and_streaming_continues():
+async def test_a_few_send_failures_are_counted_and_streaming_continues(in_thread):
     sink = RecordingSink(fail_times=2)
-    streamer = SetpointStreamer(sink, TrajectoryQueue(), T_S, A_MAX, max_send_failures=5)
+    streamer = make(in_thread, sink, TrajectoryQueue(), max_send_failures=5)
     await run_for(streamer, hold0(), 0.3)
     assert streamer.stats.send_errors == 2
     assert len(sink.sent) >= 8
@@ -201,6 +219,103 @@ async def test_plain_async_callable_works_as_sink():
     streamer = SetpointStreamer(send, TrajectoryQueue(), T_S, A_MAX)
     await run_for(streamer, hold0(), 0.2)
     assert len(got) >= 5
+
+
+async def test_thread_streamer_sends_from_its_own_thread_and_never_after_it_is_stopped():
+    sink = RecordingSink()
+    streamer = make(True, sink, TrajectoryQueue())
+    assert streamer.in_thread
+    await run_for(streamer, hold0(), 0.3)
+    n = len(sink.sent)
+    assert n >= 8
+    assert sink.threads and threading.get_native_id() not in sink.threads
+    assert not any(t.name == "depthpilot-streamer" for t in threading.enumerate())
+    await asyncio.sleep(0.1)
+    assert len(sink.sent) == n  # run() returned: the thread had ended
+
+
+async def test_thread_streamer_keeps_deadlines_within_a_millisecond_at_the_median():
+    sink = RecordingSink()
+    streamer = make(True, sink, TrajectoryQueue(), keep_records=True)
+    await run_for(streamer, hold0(), 1.0)
+    lateness = np.array([r.sent_s - r.deadline_s for r in streamer.records])
+    assert (lateness >= -1e-4).all()
+    # the loop's selector wakes on whole milliseconds; a thread sleeps to the kernel timer
+    assert np.median(lateness) < 0.001
+
+
+async def test_thread_streamer_asks_for_realtime_and_says_when_refused():
+    seen: list[int] = []
+
+    class PolicySink(RecordingSink):
+        def send_setpoint_now(self, p_W, v_W, a_W, yaw_rad) -> None:
+            seen.append(os.sched_getscheduler(0))
+            super().send_setpoint_now(p_W, v_W, a_W, yaw_rad)
+
+    streamer = make(True, PolicySink(), TrajectoryQueue(), realtime_priority=5)
+    await run_for(streamer, hold0(), 0.2)
+    assert seen
+    if streamer.realtime_error is None:
+        assert set(seen) == {os.SCHED_FIFO}
+    else:  # no permission here: said, and streamed time-shared all the same
+        assert "not permitted" in streamer.realtime_error or "SCHED_FIFO" in streamer.realtime_error
+        assert os.SCHED_FIFO not in seen
+
+
+async def test_a_failure_in_the_streamer_thread_reaches_the_awaiting_task():
+    class Broken(RecordingSink):
+        def send_setpoint_now(self, p_W, v_W, a_W, yaw_rad) -> None:
+            raise RuntimeError("sink bug")
+
+    streamer = make(True, Broken(), TrajectoryQueue())
+    with pytest.raises(RuntimeError, match="sink bug"):
+        await asyncio.wait_for(streamer.run(hold0()), timeout=2.0)
+
+
+def test_thread_streamer_refuses_what_it_cannot_honour():
+    async def send(p_W, v_W, a_W, yaw_rad):
+        pass
+
+    with pytest.raises(SetpointError, match="send_setpoint_now"):
+        SetpointStreamer(send, TrajectoryQueue(), T_S, A_MAX, in_thread=True)
+    with pytest.raises(SetpointError, match="time.monotonic"):
+        SetpointStreamer(RecordingSink(), TrajectoryQueue(), T_S, A_MAX, in_thread=True, clock=time.perf_counter)
+    with pytest.raises(SetpointError, match="spin_s"):
+        SetpointStreamer(RecordingSink(), TrajectoryQueue(), T_S, A_MAX, in_thread=True, spin_s=0.001)
+    with pytest.raises(SetpointError, match="in_thread"):
+        SetpointStreamer(RecordingSink(), TrajectoryQueue(), T_S, A_MAX, realtime_priority=10)
+    with pytest.raises(SetpointError, match="1-99"):
+        SetpointStreamer(RecordingSink(), TrajectoryQueue(), T_S, A_MAX, in_thread=True, realtime_priority=0)
+
+
+def test_queue_shared_between_threads_pops_every_due_sample_once_in_order():
+    queue = TrajectoryQueue()
+    t0 = 1000.0
+    popped: list[float] = []
+    stop = threading.Event()
+
+    def pop() -> None:
+        k = 0
+        give_up = time.monotonic() + 10.0
+        while not (stop.is_set() and len(queue) == 0) and time.monotonic() < give_up:
+            s = queue.pop_due(t0 + k * T_S, T_S / 2)
+            if s is not None:
+                popped.append(s.t_s)
+            k = min(k + 1, 2100)  # past the last patch it keeps asking at the end
+
+    # the planner side: 200 patches of 10 samples, each starting where the last ended
+    patches = [line(t0 + 10 * T_S * i, 10, v_x=1.0) for i in range(200)]
+    th = threading.Thread(target=pop)
+    for p in patches[:5]:
+        queue.push(p)
+    th.start()
+    for p in patches[5:]:
+        queue.push(p)
+    stop.set()
+    th.join(timeout=10)
+    assert not th.is_alive()
+    assert (np.diff(popped) > 0).all()
+    assert len(popped) + queue.dropped == 2000
 
 
 # ---------------------------------------------------------------- pure parts
