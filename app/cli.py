@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--planner-in", choices=["auto", "process", "thread"], default="auto",
                    help="where the mission's step (the planner) runs: its own lower-priority process, or a"
                    " worker thread beside the streamer (default auto: a process on 4 or more CPU cores)")
+    r.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority (1-99) of the setpoint streamer's thread and MAVSDK's threads;"
+                   " 0 runs them time-shared (default 10; refused without root or CAP_SYS_NICE, then said)")
 
     for name, text in (("status", "show the running flight's state"), ("arm", "arm a flight waiting for it"),
                        ("abort", "abort the running flight (out of offboard, then the abort policy)"),
@@ -113,6 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stream only: busy-wait the last MS milliseconds before each setpoint deadline")
     b.add_argument("--planner-in", choices=["auto", "process", "thread"], default=None,
                    help="stream only: the planner in its own process or a worker thread (default auto, as run)")
+    b.add_argument("--streamer-in", choices=["thread", "loop"], default=None,
+                   help="stream only: the streamer in a thread of its own (default, as run) or in the event loop")
+    b.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                   help="stream only: SCHED_FIFO priority of the setpoint path, 0 time-shared (default 10, as run)")
 
     s = sub.add_parser("sim", help="the simulator: fake PX4 (MAVLink/UDP) + depth camera (ZMQ)")
     s.add_argument("sim_mode", nargs="?", choices=["camera"],
@@ -155,6 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _realtime_priority(value: int | None) -> int | None:
+    """``--realtime-priority``: None (not given) is the default, 0 is off."""
+    from app.runtime.realtime import DEFAULT_PRIORITY
+
+    if value is None:
+        return DEFAULT_PRIORITY
+    if value == 0:
+        return None
+    if not 1 <= value <= 99:
+        raise UsageError(f"--realtime-priority must be 0 (off) or 1-99, got {value}")
+    return value
+
+
 def _print_result(result: dict[str, Any], as_json: bool) -> None:
     if not as_json:
         for key, value in result.items():
@@ -184,6 +204,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                 curve=args.curve,
                 abort_policy=args.abort_policy,
                 planner_in=args.planner_in,
+                realtime_priority=_realtime_priority(args.realtime_priority),
             )
         )
     if args.command in ("status", "arm", "abort", "land"):
@@ -225,6 +246,17 @@ def _dispatch(args: argparse.Namespace) -> int:
             if args.what != "stream":
                 raise UsageError("--planner-in applies to 'bench stream' only")
             kwargs["step_in"] = args.planner_in
+        for flag, key, value in (
+            ("--streamer-in", "streamer_in", args.streamer_in),
+            ("--realtime-priority", "realtime_priority", args.realtime_priority),
+        ):
+            if value is None:
+                continue
+            if args.what != "stream":
+                raise UsageError(f"{flag} applies to 'bench stream' only")
+            kwargs[key] = _realtime_priority(value) if key == "realtime_priority" else value
+        if kwargs.get("streamer_in", "thread") == "thread" and kwargs.get("spin_s", 0.0) > 0:
+            raise UsageError("--spin-ms applies to the event-loop streamer: add --streamer-in loop")
         result = _load(BENCHES[args.what])(**kwargs)
         _print_result(result, args.json)
         return 0

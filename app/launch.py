@@ -26,6 +26,7 @@ from typing import Any, Callable, TextIO
 
 from app.config import load_mission, load_world
 from app.errors import DepthpilotError, UsageError
+from app.runtime.realtime import DEFAULT_PRIORITY
 
 __all__ = ["RunArgs", "run_command", "SimProcess", "free_port", "planner_placement"]
 
@@ -50,12 +51,14 @@ class RunArgs:
     curve: bool = False
     abort_policy: str | None = None
     planner_in: str = "auto"  # auto, process or thread: see planner_placement
+    realtime_priority: int | None = DEFAULT_PRIORITY  # SCHED_FIFO of the setpoint path; None: time-shared
 
 
 # with fewer cores the mission's process competes for the CPU with the streamer's
 # (and, on a development machine, with the simulator): measured on 2 cores, the
-# setpoint jitter p99 of `depthpilot run` was 9-11 ms with the planner in a thread
-# and 14-18 ms with it in a process (README, Known limits)
+# send-side setpoint jitter p99 of `depthpilot run missions/obstacle_field.yaml` was
+# 1.1 ms with the planner in a thread and 3.3 ms with it in a process, the setpoint
+# path at real-time priority (README, Known limits)
 PROCESS_MIN_CPUS = 4
 
 
@@ -294,7 +297,7 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         wait_arm = args.wait_arm if args.wait_arm is not None else args.connect is not None
         supervisor = Supervisor(
             cfg, vehicle, depth, flight_log, progress, wait_arm=wait_arm, abort_policy=operator_cfg.abort_policy,
-            step_in=step_in,
+            step_in=step_in, realtime_priority=args.realtime_priority,
         )
         # a run of the built-in simulator moves to a free port when the default is taken
         fallback = "tcp://127.0.0.1:*" if sim is not None and args.control is None and control_keys is None else None

@@ -23,6 +23,7 @@ interrupt); never an unhandled exception in the air.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 import math
 import sys
@@ -55,6 +56,7 @@ from app.planning.trajectory import Trajectory, TrajectorySample
 from app.runtime.failsafe import FailsafeAction, FailsafeInputs, FailsafeMonitor, FailsafeTriggered, LoopWatchdog
 from app.runtime.geofence import Geofence
 from app.runtime.protocols import DepthSource, VehicleLink
+from app.runtime.realtime import DEFAULT_PRIORITY
 from app.runtime.streamer import SetpointStreamer, TrajectoryQueue, hold_sample
 from app.runtime.worker import ProcessStepper, Stepper, ThreadStepper
 from app.state import FlightMode, LandedState
@@ -87,6 +89,14 @@ class FlightLogSink(Protocol):
     def event(self, t_s: float, kind: str, **data: Any) -> None: ...
 
 
+def _sync_method(obj: Any, name: str) -> Callable[..., Any] | None:
+    """``obj.name`` when it is a plain (not async) callable: a capability of the link."""
+    method = getattr(obj, name, None)
+    if not callable(method) or inspect.iscoroutinefunction(method):
+        return None
+    return method
+
+
 class _LoggingSink:
     """The vehicle's setpoint input, with every sent setpoint written to the log."""
 
@@ -95,9 +105,18 @@ class _LoggingSink:
         self._log = flight_log
         self._streamer = streamer
         self._clock = clock
+        send_now = _sync_method(vehicle, "send_setpoint_now")
+        if send_now is not None:
+            # the vehicle can be fed from the streamer's own thread: so can this sink
+            self._send_now = send_now
+            self.send_setpoint_now = self._send_now_logged
 
     async def send_setpoint(self, p_W: Any, v_W: Any, a_W: Any, yaw_rad: float) -> None:
         await self._vehicle.send_setpoint(p_W, v_W, a_W, yaw_rad)
+        self._log.setpoint(self._clock(), p_W, v_W, a_W, yaw_rad, source=self._streamer().mode.value)
+
+    def _send_now_logged(self, p_W: Any, v_W: Any, a_W: Any, yaw_rad: float) -> None:
+        self._send_now(p_W, v_W, a_W, yaw_rad)
         self._log.setpoint(self._clock(), p_W, v_W, a_W, yaw_rad, source=self._streamer().mode.value)
 
 
@@ -153,6 +172,13 @@ class Supervisor:
         a computer with cores to spare (`depthpilot run --planner-in`).
     step_nice : int
         Niceness added to the mission's process.
+    realtime_priority : int or None
+        When the vehicle can be fed from any thread (``send_setpoint_now``, the
+        MAVSDK vehicle) the streamer ticks in a thread of its own; this is the
+        SCHED_FIFO priority asked for it and for the MAVSDK library's threads
+        (:mod:`app.runtime.realtime`). None: time-shared like everything else. A
+        refusal (no permission) is reported in a progress line and in
+        :meth:`health`, and the flight goes on time-shared.
 
     Operator control (app/runtime/operator.py calls these from the event loop): the
     flight runs as a task; an abort cancels it in any phase, stops the streamer and
@@ -178,6 +204,7 @@ class Supervisor:
         mission: Any = None,
         step_in: str = "thread",
         step_nice: int = 5,
+        realtime_priority: int | None = DEFAULT_PRIORITY,
     ) -> None:
         self.cfg = mission_cfg
         self.vehicle = vehicle
@@ -205,9 +232,13 @@ class Supervisor:
         sink: Any = vehicle
         if flight_log is not None:
             sink = _LoggingSink(vehicle, flight_log, lambda: self.streamer, clock)
+        in_thread = _sync_method(sink, "send_setpoint_now") is not None and clock is time.monotonic
+        self.realtime_priority = realtime_priority if in_thread else None
+        self.link_realtime_error: str | None = None
         self.streamer = SetpointStreamer(
             sink, self.queue, planner.t_s_s, planner.limits.a_max_m_s2, clock=clock,
-            fence=Geofence.from_mission(mission_cfg),
+            fence=Geofence.from_mission(mission_cfg), in_thread=in_thread,
+            realtime_priority=self.realtime_priority,
         )
         if step_in == "thread":
             self.stepper: Stepper = ThreadStepper(mission if mission is not None else make_mission(mission_cfg))
@@ -393,6 +424,32 @@ class Supervisor:
             watchdog_tripped=self.loop_watchdog.tripped.is_set(),
         )
 
+    def _raise_link(self) -> None:
+        """Put the vehicle link's own threads at the streamer's real-time priority."""
+        raise_link = _sync_method(self.vehicle, "make_link_realtime")
+        if self.realtime_priority is None or raise_link is None:
+            return
+        self.link_realtime_error = raise_link(self.realtime_priority)
+        if self.link_realtime_error is None:
+            self.progress(f"setpoint path at real-time priority {self.realtime_priority} (SCHED_FIFO)")
+        else:
+            self.progress(
+                f"setpoint path without real-time priority: {self.link_realtime_error};"
+                " on a busy computer expect setpoint jitter of several ms (README, Known limits)"
+            )
+
+    def realtime(self) -> dict[str, Any]:
+        """Where the setpoint path runs: the streamer's thread and the link's, and why not."""
+        st = self.streamer
+        asked = self.realtime_priority
+        return {
+            "streamer_in_thread": st.in_thread,
+            "priority": asked,
+            "streamer_realtime": asked is not None and st.stats.ticks > 0 and st.realtime_error is None,
+            "link_realtime": asked is not None and self.link_realtime_error is None,
+            "refused": st.realtime_error or self.link_realtime_error,
+        }
+
     def _watchdog_trip(self) -> None:
         """Run by the loop watchdog's thread: take offboard away while the loop is stuck."""
         hold = getattr(self.vehicle, "emergency_hold", None)
@@ -409,6 +466,7 @@ class Supervisor:
             "patches_refused": self.patches_refused,
             "geofence_clips": self.streamer.stats.fence_clips,
             "loop_watchdog_tripped": self.loop_watchdog.tripped.is_set(),
+            "setpoint_path": self.realtime(),
         }
         if self.depth is not None:
             st = self.depth.stats
@@ -443,6 +501,7 @@ class Supervisor:
             tg.create_task(self.stepper.start(), name="mission-process")
             self._phase = "connecting"
             await self.vehicle.connect()
+            self._raise_link()
             self._phase = "preflight_checks"
             self.progress("autopilot connected; waiting for health")
             await self.vehicle.wait_ready()

@@ -48,6 +48,14 @@ def test_figure_eight_is_tracked_with_compensation(tmp_path: Path) -> None:
     log = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
     kinds = {json.loads(line)["type"] for line in log}
     assert {"setpoint", "telemetry", "trajectory", "event"} <= kinds
+    # the setpoints went out from the streamer's own thread, at real-time priority
+    # where this machine allows it, and the result says which
+    path = result["health"]["setpoint_path"]
+    assert path["streamer_in_thread"] and path["priority"] == 10
+    if path["refused"] is None:
+        assert path["streamer_realtime"] and path["link_realtime"]
+    else:
+        assert not (path["streamer_realtime"] and path["link_realtime"])
 
 
 @pytest.mark.parametrize("planner_in", ["thread", "process"])
@@ -63,11 +71,15 @@ def test_square_gates_passes_every_gate_without_touching_a_frame(tmp_path: Path,
 
 
 def test_obstacle_field_reaches_the_goal_plane_without_collision(tmp_path: Path) -> None:
-    code, result, err = run_mission(ROOT / "missions" / "obstacle_field.yaml", tmp_path)
+    # time-shared, as where no real-time priority is granted
+    code, result, err = run_mission(ROOT / "missions" / "obstacle_field.yaml", tmp_path, "--realtime-priority", "0")
     assert result["outcome"] == "success", err[-3000:]
     assert code == 0
     assert result["collisions"] == 0
     assert result["mode_switches"] >= 1  # the straight line collides: it had to escape
+    path = result["health"]["setpoint_path"]
+    assert path["streamer_in_thread"] and path["priority"] is None
+    assert not path["streamer_realtime"] and not path["link_realtime"]
 
 
 def test_a_bad_mission_file_flies_nothing_and_exits_2(tmp_path: Path) -> None:
