@@ -19,10 +19,18 @@ Four processes, as in flight:
   on 4 or more cores). The planner's vehicle state is the frame's pose at capture
   moving at 1 m/s (the receiver has no physics).
 
+The streamer ticks in a thread of its own at SCHED_FIFO priority, and libmavsdk's
+threads (one of which puts the datagram on the wire) are raised to it, as in
+``depthpilot run`` (app/runtime/realtime.py); ``realtime_refused`` says why not
+where the system refuses, and the numbers are then time-shared ones.
+
 Jitter is ``|period - T_s|`` between consecutive setpoints as received. MAVSDK
 re-sends the last setpoint itself when none came for 50 ms; such re-sends are
 counted (``mavsdk_resends``) and would cap the receiver's ``max_gap_ms``, so the
-streamer's own send-side numbers are reported too.
+streamer's own send-side numbers are reported too. libmavsdk also, about every 3 s,
+puts one setpoint on the wire twice, 40 us apart: the second copy is not a
+setpoint of its own (:func:`distinct_setpoints`), is counted in ``wire_copies``,
+and left out of the headline numbers; ``every_datagram_*`` keeps it in.
 """
 
 from __future__ import annotations
@@ -44,12 +52,41 @@ from typing import Any
 import numpy as np
 
 from app.errors import DepthpilotError
+from app.runtime.realtime import DEFAULT_PRIORITY
 
 __all__ = ["run", "receiver_main", "camera_main"]
 
 _READY = "ready"
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _MSG_SET_POSITION_TARGET_LOCAL_NED = 84
+_SETPOINT_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw")
+# a datagram identical to the one before and this close behind it is a second copy
+# of one setpoint, not a setpoint of its own (see distinct_setpoints)
+_COPY_WINDOW_S = 0.001
+
+
+def distinct_setpoints(t_s: np.ndarray, content: np.ndarray, window_s: float = _COPY_WINDOW_S) -> np.ndarray:
+    """Mask of the datagrams that carry a new setpoint.
+
+    libmavsdk now and then puts one setpoint on the wire twice, the copies 40 us
+    apart (measured: about every 3 s, both after the one call that sent it). To the
+    autopilot the copy changes nothing: same setpoint, same moment. A datagram is a
+    copy when its content equals the previous one's and it came within
+    ``window_s``; MAVSDK's own 20 Hz re-send of a stale setpoint comes 50 ms late
+    and is not one.
+
+    Parameters
+    ----------
+    t_s : (N,) ndarray
+        Receive times, seconds, increasing.
+    content : (N, K) ndarray
+        What each datagram says.
+    """
+    keep = np.ones(t_s.size, dtype=bool)
+    if t_s.size > 1:
+        same = (content[1:] == content[:-1]).all(axis=1)
+        keep[1:] = ~(same & (np.diff(t_s) < window_s))
+    return keep
 
 
 def _free_port(kind: int) -> int:
@@ -64,8 +101,9 @@ def _free_port(kind: int) -> int:
 def receiver_main(port: int) -> int:
     """Be an autopilot for MAVSDK on ``udpin://127.0.0.1:port``; time its setpoints.
 
-    Runs until stdin closes, then prints one JSON line: ``{"t_s": [...], "x": [...]}``
-    (kernel receive times in seconds, and the north coordinate of each setpoint).
+    Runs until stdin closes, then prints one JSON line: ``{"t_s": [...], "x": [...],
+    "sp": [...]}`` (kernel receive times in seconds, the north coordinate of each
+    setpoint, and its whole content: position, velocity, acceleration, yaw).
     """
     from pymavlink.dialects.v20 import common as mavlink
 
@@ -86,6 +124,7 @@ def receiver_main(port: int) -> int:
     custom_hold = (4 << 16) | (3 << 24)  # PX4 AUTO.LOITER
     times: list[float] = []
     xs: list[float] = []
+    sps: list[list[float]] = []
     next_hb = 0.0
     print(_READY, flush=True)
     while not stop.is_set():
@@ -114,7 +153,8 @@ def receiver_main(port: int) -> int:
             if msg.get_msgId() == _MSG_SET_POSITION_TARGET_LOCAL_NED:
                 times.append(t_rx)
                 xs.append(float(msg.x))
-    print(json.dumps({"t_s": times, "x": xs}), flush=True)
+                sps.append([float(getattr(msg, f)) for f in _SETPOINT_FIELDS])
+    print(json.dumps({"t_s": times, "x": xs, "sp": sps}), flush=True)
     return 0
 
 
@@ -251,7 +291,15 @@ def _plan_load(t_s_s: float) -> PlanLoad:
 
 
 async def _fly(
-    mavlink_url: str, depth_url: str, duration_s: float, t_s_s: float, spin_s: float, plan: bool, step_in: str
+    mavlink_url: str,
+    depth_url: str,
+    duration_s: float,
+    t_s_s: float,
+    spin_s: float,
+    plan: bool,
+    step_in: str,
+    in_thread: bool,
+    priority: int | None,
 ) -> dict[str, Any]:
     from functools import partial
 
@@ -268,7 +316,10 @@ async def _fly(
     vehicle = MavsdkVehicle(mavlink_url, connect_timeout_s=15.0)
     depth = ZmqDepthSource(depth_url)
     queue = TrajectoryQueue()
-    streamer = SetpointStreamer(vehicle, queue, t_s_s, pcfg.limits.a_max_m_s2, spin_s=spin_s)
+    streamer = SetpointStreamer(
+        vehicle, queue, t_s_s, pcfg.limits.a_max_m_s2, spin_s=spin_s, in_thread=in_thread, realtime_priority=priority
+    )
+    link_refused: str | None = None
     p0 = np.array([0.0, 0.0, 1.5])
     step_ms: list[float] = []
     compute_ms: list[float] = []
@@ -277,6 +328,8 @@ async def _fly(
     try:
         await stepper.start()
         await vehicle.connect()
+        if priority is not None:
+            link_refused = vehicle.make_link_realtime(priority)
         await depth.start()
         stream_task = asyncio.create_task(streamer.run(hold_sample(time.monotonic(), p0, 0.0)))
         t_end = time.monotonic() + duration_s
@@ -311,6 +364,9 @@ async def _fly(
 
     return {
         "send": streamer.jitter(),
+        "streamer_in": "thread" if in_thread else "loop",
+        "realtime_priority": priority,
+        "realtime_refused": streamer.realtime_error or link_refused,
         "sent": vehicle.setpoints_sent,
         "plan_ticks": st.plan_ticks,
         "brake_ticks": st.brake_ticks,
@@ -335,6 +391,8 @@ def run(
     spin_s: float = 0.0,
     plan: bool = True,
     step_in: str = "auto",
+    streamer_in: str = "thread",
+    realtime_priority: int | None = DEFAULT_PRIORITY,
 ) -> dict[str, Any]:
     """Measure the setpoint stream at the receiver while planning on 30 Hz depth.
 
@@ -357,11 +415,25 @@ def run(
         ``planner_step_*`` is the step's own compute time (in the planner's process
         or thread); ``planner_roundtrip_*`` adds what the loop waits for it (pipe and
         scheduling).
+    streamer_in : {"thread", "loop"}
+        The streamer in a thread of its own (as ``depthpilot run``) or as a task of
+        the event loop.
+    realtime_priority : int or None
+        SCHED_FIFO priority of the streamer's thread and of libmavsdk's threads, as
+        ``depthpilot run --realtime-priority``; None: time-shared. Where the system
+        refuses, ``realtime_refused`` says why and the numbers are time-shared ones.
     """
     from app.launch import planner_placement
 
     step_in = planner_placement(step_in)
     from app.runtime.streamer import jitter_summary
+
+    if streamer_in not in ("thread", "loop"):
+        raise DepthpilotError(f"streamer_in must be 'thread' or 'loop', not {streamer_in!r}")
+    if streamer_in == "loop" and realtime_priority is not None:
+        realtime_priority = None  # a priority is the streamer thread's; the loop is time-shared
+    if streamer_in == "thread" and spin_s > 0:
+        raise DepthpilotError("spin applies to the event-loop streamer (streamer_in='loop')")
 
     duration_s = 5.0 if quick else 20.0
     t_s_s = 0.02
@@ -375,7 +447,10 @@ def run(
         camera = _spawn(["camera", "--url", depth_url])
         sys.setswitchinterval(switch_interval_s)
         flown = asyncio.run(
-            _fly(f"udpin://127.0.0.1:{udp_port}", depth_url, duration_s, t_s_s, spin_s, plan, step_in)
+            _fly(
+                f"udpin://127.0.0.1:{udp_port}", depth_url, duration_s, t_s_s, spin_s, plan, step_in,
+                streamer_in == "thread", realtime_priority,
+            )
         )
     finally:
         sys.setswitchinterval(old_interval)
@@ -384,10 +459,13 @@ def run(
             camera.wait(timeout=10)
         out, _ = receiver.communicate(input="", timeout=30)
     got = json.loads(out.strip().splitlines()[-1])
-    t_rx = np.asarray(got["t_s"], dtype=float)
-    if t_rx.size < 10:
-        raise DepthpilotError(f"the receiver heard only {t_rx.size} setpoints")
+    t_all = np.asarray(got["t_s"], dtype=float)
+    if t_all.size < 10:
+        raise DepthpilotError(f"the receiver heard only {t_all.size} setpoints")
+    distinct = distinct_setpoints(t_all, np.asarray(got["sp"], dtype=float).reshape(t_all.size, -1))
+    t_rx = t_all[distinct]
     rx = jitter_summary(t_rx, t_s_s)
+    rx_all = jitter_summary(t_all, t_s_s)
     send = flown.pop("send")
     target_ok = rx["period_jitter_p99_ms"] <= 2.0 and rx["max_gap_ms"] <= 3 * t_s_s * 1e3
     return {
@@ -398,7 +476,11 @@ def run(
         "period_jitter_max_ms": rx["period_jitter_max_ms"],
         "max_gap_ms": rx["max_gap_ms"],
         "mean_period_ms": rx["mean_period_ms"],
-        "received": int(t_rx.size),
+        "received": int(t_all.size),
+        "distinct": int(t_rx.size),
+        "wire_copies": int(t_all.size - t_rx.size),
+        "every_datagram_jitter_p99_ms": rx_all["period_jitter_p99_ms"],
+        "every_datagram_max_gap_ms": rx_all["max_gap_ms"],
         "mavsdk_resends": int(t_rx.size) - int(flown["sent"]),
         "send_jitter_p50_ms": send["period_jitter_p50_ms"],
         "send_jitter_p99_ms": send["period_jitter_p99_ms"],
@@ -431,12 +513,18 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--spin-ms", type=float, default=0.0)
     b.add_argument("--no-plan", action="store_true")
     b.add_argument("--planner-in", choices=("auto", "process", "thread"), default="auto")
+    b.add_argument("--streamer-in", choices=("thread", "loop"), default="thread")
+    b.add_argument("--realtime-priority", type=int, default=DEFAULT_PRIORITY, help="0: time-shared")
     args = p.parse_args(argv)
     if args.what == "receiver":
         return receiver_main(args.port)
     if args.what == "camera":
         return camera_main(args.url, args.rate_hz)
-    print(json.dumps(run(args.quick, args.switch_interval_ms * 1e-3, args.spin_ms * 1e-3, not args.no_plan, args.planner_in)))
+    priority = args.realtime_priority or None
+    print(json.dumps(run(
+        args.quick, args.switch_interval_ms * 1e-3, args.spin_ms * 1e-3, not args.no_plan, args.planner_in,
+        args.streamer_in, priority,
+    )))
     return 0
 
 

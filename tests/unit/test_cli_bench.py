@@ -15,9 +15,13 @@ from app.cli import main
         (["bench", "stream", "--spin-ms", "-1"], "--spin-ms must be between 0 and 20 ms"),
         (["bench", "stream", "--spin-ms", "nan"], "--spin-ms must be between 0 and 20 ms"),
         (["bench", "planner", "--planner-in", "process"], "--planner-in applies to 'bench stream' only"),
+        (["bench", "planner", "--streamer-in", "loop"], "--streamer-in applies to 'bench stream' only"),
+        (["bench", "stream", "--realtime-priority", "120"], "--realtime-priority must be 0 (off) or 1-99"),
+        (["bench", "stream", "--spin-ms", "1"], "--spin-ms applies to the event-loop streamer"),
+        (["run", "missions/obstacle_field.yaml", "--realtime-priority", "-3"], "--realtime-priority must be 0 (off) or 1-99"),
     ],
 )
-def test_a_bad_spin_option_is_a_usage_error(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_bad_bench_or_priority_option_is_a_usage_error(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(argv) == 2
     assert message in capsys.readouterr().err
 
@@ -38,3 +42,16 @@ def test_an_unknown_planner_placement_is_a_usage_error() -> None:
 
     with pytest.raises(UsageError, match="auto, process or thread"):
         planner_placement("gpu", 8)
+
+
+def test_distinct_setpoints_drops_only_a_close_identical_copy() -> None:
+    import numpy as np
+
+    from app.bench.stream import distinct_setpoints
+
+    t = np.array([0.0, 0.02, 0.02004, 0.04, 0.06, 0.11])
+    sp = np.array([[0.0], [1.0], [1.0], [1.0], [2.0], [2.0]])
+    # the copy 40 us behind its twin goes; the same content a period later (a hold) and
+    # MAVSDK's 50 ms re-send of a stale setpoint stay
+    assert distinct_setpoints(t, sp).tolist() == [True, True, False, True, True, True]
+    assert distinct_setpoints(t, np.array([[0.0], [1.0], [1.5], [1.0], [2.0], [2.0]])).all()
