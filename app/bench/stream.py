@@ -488,6 +488,9 @@ def run(
         "machine_sleep_jitter_p50_ms": floor["period_jitter_p50_ms"],
         "machine_sleep_jitter_p99_ms": floor["period_jitter_p99_ms"],
         "machine_sleep_max_gap_ms": floor["max_gap_ms"],
+        # False: a bare sleep loop, before anything else starts, already misses the
+        # target; the host (a loaded or virtualised one) stalls every thread alike
+        "machine_allows_target": bool(floor["period_jitter_p99_ms"] <= 2.0),
         "switch_interval_ms": switch_interval_s * 1e3,
         "spin_ms": spin_s * 1e3,
         "planning": plan,
