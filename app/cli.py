@@ -255,6 +255,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             if args.what != "stream":
                 raise UsageError(f"{flag} applies to 'bench stream' only")
             kwargs[key] = _realtime_priority(value) if key == "realtime_priority" else value
+        if kwargs.get("streamer_in") == "loop" and kwargs.get("realtime_priority") is not None:
+            raise UsageError("--realtime-priority applies to the streamer's own thread, not --streamer-in loop")
         if kwargs.get("streamer_in", "thread") == "thread" and kwargs.get("spin_s", 0.0) > 0:
             raise UsageError("--spin-ms applies to the event-loop streamer: add --streamer-in loop")
         result = _load(BENCHES[args.what])(**kwargs)

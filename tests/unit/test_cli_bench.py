@@ -18,6 +18,7 @@ from app.cli import main
         (["bench", "planner", "--streamer-in", "loop"], "--streamer-in applies to 'bench stream' only"),
         (["bench", "stream", "--realtime-priority", "120"], "--realtime-priority must be 0 (off) or 1-99"),
         (["bench", "stream", "--spin-ms", "1"], "--spin-ms applies to the event-loop streamer"),
+        (["bench", "stream", "--streamer-in", "loop", "--realtime-priority", "5"], "not --streamer-in loop"),
         (["run", "missions/obstacle_field.yaml", "--realtime-priority", "-3"], "--realtime-priority must be 0 (off) or 1-99"),
     ],
 )
