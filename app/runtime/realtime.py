@@ -94,7 +94,7 @@ def make_realtime(priority: int, tid: int = 0) -> str | None:
     except PermissionError:
         return "not permitted (needs root or CAP_SYS_NICE, or an rtprio limit)"
     except ProcessLookupError:
-        return f"thread {tid} has ended"
+        return f"no thread {tid} (it has ended)"
     except OSError as err:
         return f"refused by the kernel: {err.strerror}"
     return None

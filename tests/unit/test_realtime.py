@@ -58,9 +58,10 @@ def test_raising_a_thread_either_works_or_says_why() -> None:
     assert os.sched_getscheduler(0) != os.SCHED_FIFO  # the calling thread alone changed
 
 
-def test_a_thread_that_has_ended_is_reported() -> None:
-    t = threading.Thread(target=lambda: None)
-    t.start()
-    t.join()
-    why = make_realtime(3, t.native_id)
-    assert why is not None
+@linux
+def test_a_thread_id_that_cannot_exist_is_reported() -> None:
+    # above pid_max no thread can have the id (an ended thread's id may be reused)
+    with open("/proc/sys/kernel/pid_max") as f:
+        tid = int(f.read()) + 1
+    why = make_realtime(3, tid)
+    assert why is not None and why
