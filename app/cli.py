@@ -246,15 +246,14 @@ def _dispatch(args: argparse.Namespace) -> int:
             if args.what != "stream":
                 raise UsageError("--planner-in applies to 'bench stream' only")
             kwargs["step_in"] = args.planner_in
-        for flag, key, value in (
-            ("--streamer-in", "streamer_in", args.streamer_in),
-            ("--realtime-priority", "realtime_priority", args.realtime_priority),
-        ):
-            if value is None:
-                continue
+        if args.streamer_in is not None:
             if args.what != "stream":
-                raise UsageError(f"{flag} applies to 'bench stream' only")
-            kwargs[key] = _realtime_priority(value) if key == "realtime_priority" else value
+                raise UsageError("--streamer-in applies to 'bench stream' only")
+            kwargs["streamer_in"] = args.streamer_in
+        if args.realtime_priority is not None:
+            if args.what != "stream":
+                raise UsageError("--realtime-priority applies to 'bench stream' only")
+            kwargs["realtime_priority"] = _realtime_priority(args.realtime_priority)
         if kwargs.get("streamer_in") == "loop" and kwargs.get("realtime_priority") is not None:
             raise UsageError("--realtime-priority applies to the streamer's own thread, not --streamer-in loop")
         if kwargs.get("streamer_in", "thread") == "thread" and kwargs.get("spin_s", 0.0) > 0:

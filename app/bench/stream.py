@@ -101,9 +101,9 @@ def _free_port(kind: int) -> int:
 def receiver_main(port: int) -> int:
     """Be an autopilot for MAVSDK on ``udpin://127.0.0.1:port``; time its setpoints.
 
-    Runs until stdin closes, then prints one JSON line: ``{"t_s": [...], "x": [...],
-    "sp": [...]}`` (kernel receive times in seconds, the north coordinate of each
-    setpoint, and its whole content: position, velocity, acceleration, yaw).
+    Runs until stdin closes, then prints one JSON line: ``{"t_s": [...], "sp": [...]}``
+    (kernel receive times in seconds, and each setpoint's content: position,
+    velocity, acceleration, yaw).
     """
     from pymavlink.dialects.v20 import common as mavlink
 
@@ -123,7 +123,6 @@ def receiver_main(port: int) -> int:
     threading.Thread(target=wait_stdin, daemon=True).start()
     custom_hold = (4 << 16) | (3 << 24)  # PX4 AUTO.LOITER
     times: list[float] = []
-    xs: list[float] = []
     sps: list[list[float]] = []
     next_hb = 0.0
     print(_READY, flush=True)
@@ -152,9 +151,8 @@ def receiver_main(port: int) -> int:
         for msg in dec.parse_buffer(data) or []:
             if msg.get_msgId() == _MSG_SET_POSITION_TARGET_LOCAL_NED:
                 times.append(t_rx)
-                xs.append(float(msg.x))
                 sps.append([float(getattr(msg, f)) for f in _SETPOINT_FIELDS])
-    print(json.dumps({"t_s": times, "x": xs, "sp": sps}), flush=True)
+    print(json.dumps({"t_s": times, "sp": sps}), flush=True)
     return 0
 
 

@@ -41,26 +41,25 @@ def python_thread_ids() -> set[int]:
     return {t.native_id for t in threading.enumerate() if t.native_id is not None}
 
 
-def _named(tid: int) -> bool:
-    """True if the thread was given a name of its own (ZMQ's ``ZMQbg/IO/0``, ...)."""
+def _name(tid: int) -> str | None:
+    """The thread's name (``comm``), None when it is gone or unreadable."""
     try:
         with open(f"{_TASKS}/{tid}/comm") as f:
-            comm = f.read().strip()
-        with open(f"{_TASKS}/{os.getpid()}/comm") as f:
-            main = f.read().strip()
+            return f.read().strip()
     except OSError:
-        return True  # gone, or unreadable: leave it alone
-    return comm != main
+        return None
 
 
 def library_threads(before: set[int]) -> set[int]:
     """Native threads started since ``before`` by a library, not by Python.
 
     Threads the interpreter started, and threads that named themselves (ZMQ's I/O
-    threads), are left out: what stays are the unnamed threads of a C++ library such
-    as libmavsdk, started between the two snapshots.
+    threads, ``ZMQbg/IO/0``), are left out: what stays are the unnamed threads (the
+    process's own name) of a C++ library such as libmavsdk, started between the two
+    snapshots.
     """
-    return {t for t in native_thread_ids() - before - python_thread_ids() if not _named(t)}
+    main = _name(os.getpid())
+    return {t for t in native_thread_ids() - before - python_thread_ids() if main is not None and _name(t) == main}
 
 
 def make_realtime(priority: int, tid: int = 0) -> str | None:

@@ -459,9 +459,6 @@ class MavsdkVehicle:
         VehicleError
             Not connected, a non-finite value, or MAVSDK refused it.
         """
-        self._send_now(p_W, v_W, a_W, yaw_rad)
-
-    def _send_now(self, p_W: ArrayLike, v_W: ArrayLike, a_W: ArrayLike, yaw_rad: float) -> None:
         _, offboard, _ = self._require()
         p = flu_to_ned(np.asarray(p_W, dtype=float).reshape(3))
         v = flu_to_ned(np.asarray(v_W, dtype=float).reshape(3))
@@ -489,7 +486,7 @@ class MavsdkVehicle:
         yaw_rad: float,
     ) -> None:
         """Send one p+v+a setpoint (F_W; m, m/s, m/s^2, rad); returns at once."""
-        self._send_now(p_W, v_W, a_W, yaw_rad)
+        self.send_setpoint_now(p_W, v_W, a_W, yaw_rad)
 
     async def start_offboard(
         self,
@@ -511,7 +508,7 @@ class MavsdkVehicle:
             that when it has not seen a setpoint stream).
         """
         _, offboard, _ = self._require()
-        self._send_now(p_W, v_W, a_W, yaw_rad)
+        self.send_setpoint_now(p_W, v_W, a_W, yaw_rad)
 
         async def keep_streaming() -> None:
             k = 0
@@ -519,7 +516,7 @@ class MavsdkVehicle:
             while True:
                 k += 1
                 await asyncio.sleep(max(0.0, t0 + k * self.stream_period_s - self._clock()))
-                self._send_now(p_W, v_W, a_W, yaw_rad)
+                self.send_setpoint_now(p_W, v_W, a_W, yaw_rad)
 
         streamer = asyncio.create_task(keep_streaming(), name="offboard initial stream")
         try:
