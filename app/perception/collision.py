@@ -88,6 +88,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -727,5 +728,13 @@ class CollisionChecker:
             raise PerceptionError(f"q_W must have shape (N, 3), got {q.shape}")
         if not np.isfinite(q).all():
             raise PerceptionError("q_W contains NaN or inf")
+        return check_kernel(q, *self.kernel_inputs(frame))
+
+    def kernel_inputs(self, frame: DepthFrame) -> tuple[Any, ...]:
+        """The arguments after the points of :func:`~app.perception.kernels.check_kernel` for ``frame``.
+
+        For the compiled loops that check points in a pass of their own
+        (:func:`app.planning.patches.check_rollouts`).
+        """
         pf = self.prepare(frame)
-        return check_kernel(q, pf.params, pf.table, pf.row_table, pf.depth_eff_m, self._x_r, self._y_r, self._log2, pf.block_px)
+        return (pf.params, pf.table, pf.row_table, pf.depth_eff_m, self._x_r, self._y_r, self._log2, pf.block_px)

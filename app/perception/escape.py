@@ -42,8 +42,9 @@ from app.config import EscapeConfig
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
+from app.perception.kernels import margin_kernel
 
-__all__ = ["EscapeDirection", "EscapeResult", "escape_candidates", "free_with_margin", "rank_candidates", "find_escape"]
+__all__ = ["EscapeDirection", "EscapeLayout", "EscapeResult", "escape_candidates", "free_with_margin", "rank_candidates", "find_escape"]
 
 
 class EscapeDirection(enum.IntEnum):
@@ -111,20 +112,52 @@ def escape_candidates(q_collision_W: ArrayLike, cfg: EscapeConfig) -> tuple[NDAr
     q = np.asarray(q_collision_W, dtype=float)
     if q.shape != (3,) or not np.isfinite(q).all():
         raise PerceptionError(f"q_collision_W must be a finite 3-vector, got {q!r}")
-    n_steps = int(np.floor(cfg.reach_m / cfg.step_m + 1e-9))
-    if n_steps < 1:
-        raise PerceptionError(f"escape reach_m {cfg.reach_m} is shorter than one step_m {cfg.step_m}")
-    n_dirs = cfg.directions
-    ring = cfg.step_m * np.repeat(np.arange(1, n_steps + 1, dtype=float), n_dirs)
-    ring_dirs = np.tile(np.arange(n_dirs), n_steps)
-    ahead = cfg.plane_ahead_m + cfg.plane_step_m * np.arange(cfg.planes, dtype=float)
-    dist = np.tile(ring, cfg.planes)
-    dirs = np.tile(ring_dirs, cfg.planes)
-    pts = np.empty((dist.size, 3))
-    pts[:, 0] = q[0] + np.repeat(ahead, ring.size)
-    pts[:, 1] = q[1] + dist * _DIRS_YZ[dirs, 0]
-    pts[:, 2] = q[2] + dist * _DIRS_YZ[dirs, 1]
-    return pts, dirs, dist
+    return EscapeLayout.of(cfg).candidates(q)
+
+
+@dataclass(frozen=True, eq=False)
+class EscapeLayout:
+    """Where a search's candidates lie about the colliding point (:func:`escape_candidates`).
+
+    The same for every search of one configuration: a planner builds it once and
+    adds the colliding point (:meth:`candidates`). The arrays are read-only.
+
+    Attributes
+    ----------
+    offsets_W : (P * K * D, 3) ndarray
+        Each candidate's offset from the colliding point, metres in F_W.
+    directions : (P * K * D,) int ndarray
+    distances_m : (P * K * D,) ndarray
+        In-plane distances from the colliding point, metres.
+    """
+
+    offsets_W: NDArray[np.float64]
+    directions: NDArray[np.int64]
+    distances_m: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, cfg: EscapeConfig) -> "EscapeLayout":
+        """The layout of ``cfg``'s planes, rings and directions."""
+        n_steps = int(np.floor(cfg.reach_m / cfg.step_m + 1e-9))
+        if n_steps < 1:
+            raise PerceptionError(f"escape reach_m {cfg.reach_m} is shorter than one step_m {cfg.step_m}")
+        n_dirs = cfg.directions
+        ring = cfg.step_m * np.repeat(np.arange(1, n_steps + 1, dtype=float), n_dirs)
+        ring_dirs = np.tile(np.arange(n_dirs), n_steps)
+        ahead = cfg.plane_ahead_m + cfg.plane_step_m * np.arange(cfg.planes, dtype=float)
+        dist = np.tile(ring, cfg.planes)
+        dirs = np.tile(ring_dirs, cfg.planes)
+        offsets = np.empty((dist.size, 3))
+        offsets[:, 0] = np.repeat(ahead, ring.size)
+        offsets[:, 1] = dist * _DIRS_YZ[dirs, 0]
+        offsets[:, 2] = dist * _DIRS_YZ[dirs, 1]
+        for arr in (offsets, dirs, dist):
+            arr.flags.writeable = False
+        return cls(offsets, dirs, dist)
+
+    def candidates(self, q_collision_W: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.float64]]:
+        """(points, directions, distances) about the finite colliding point ``q_collision_W`` (3,), as :func:`escape_candidates`."""
+        return q_collision_W + self.offsets_W, self.directions.copy(), self.distances_m.copy()
 
 
 def free_with_margin(states: NDArray[np.int8], cfg: EscapeConfig) -> NDArray[np.bool_]:
@@ -149,15 +182,10 @@ def free_with_margin(states: NDArray[np.int8], cfg: EscapeConfig) -> NDArray[np.
         margin: what lies there was not checked.
     """
     n_steps = int(np.floor(cfg.reach_m / cfg.step_m + 1e-9))
-    free = (np.asarray(states) == CollisionState.FREE).reshape(cfg.planes, n_steps, cfg.directions)
-    ok = free.copy()
-    for j in range(1, cfg.margin_steps + 1):
-        ok[:, : n_steps - j] &= free[:, j:]
-        ok[:, n_steps - j :] = False
-    for j in range(1, cfg.margin_planes + 1):
-        ok[: cfg.planes - j] &= free[j:]
-        ok[cfg.planes - j :] = False
-    return ok.reshape(-1)
+    st = np.asarray(states)
+    if st.shape != (cfg.planes * n_steps * cfg.directions,):
+        raise PerceptionError(f"states must be one per candidate ({cfg.planes * n_steps * cfg.directions}), got shape {st.shape}")
+    return margin_kernel(st.astype(np.int8, copy=False), cfg.planes, n_steps, cfg.directions, cfg.margin_steps, cfg.margin_planes)
 
 
 def rank_candidates(

@@ -7,7 +7,16 @@
 - :func:`block_returns_kernel`: the block medians and their rays of
   :func:`app.perception.memory.frame_returns`;
 - :func:`cell_keys_kernel`, :func:`nearest_within_kernel`: the point memory's
-  nearest-return search (:meth:`app.perception.memory.PointMemory.distance`).
+  nearest-return search (:meth:`app.perception.memory.PointMemory.distance`);
+- :func:`memory_add_kernel`: a frame's returns merged into the point memory, one a
+  voxel, with the search grid of its radius
+  (:meth:`~app.perception.memory.PointMemory.add_returns`);
+- :func:`margin_kernel`: the escape candidates free with their margins
+  (:func:`app.perception.escape.free_with_margin`).
+
+:func:`check_into` and :func:`nearest_d2` are the check's and the search's loops
+for other compiled loops to call (the planner's fused rollout check,
+:func:`app.planning.kernels.check_rollouts_kernel`).
 
 A plan cycle checks a few hundred shields; vectorised over them, numpy spent most of
 its time in per-call overhead (about a hundred array operations a batch, each a few
@@ -27,7 +36,8 @@ stages documented in :mod:`app.perception.collision`:
 Each is compiled ahead of its first call (signature given, machine code cached
 beside the module) and releases the GIL. The check's answer is the
 reference's (:mod:`app.perception.reference`), point for point: the property tests
-check it; the others give the floats of the numpy code they replaced.
+check it; the others give the floats and picks of the numpy code they replaced
+(the tests compare them with it).
 """
 
 from __future__ import annotations
@@ -44,6 +54,10 @@ __all__ = [
     "block_returns_kernel",
     "cell_keys_kernel",
     "nearest_within_kernel",
+    "check_into",
+    "memory_add_kernel",
+    "margin_kernel",
+    "nearest_d2",
     "P_R_SW",
     "P_A_CW",
     "P_B_C",
@@ -105,32 +119,11 @@ def cover_extent(h, l, psi_x, psi, r):  # type: ignore[no-untyped-def]
     return lo, hi
 
 
-@numba.njit(
-    int8[::1](
-        _in(float64, 2),
-        _in(float64, 1),
-        _in(float32, 4),
-        _in(float32, 3),
-        _in(float32, 2),
-        _in(float64, 1),
-        _in(float64, 1),
-        _in(int64, 1),
-        int64,
-    ),
-    cache=True,
-    nogil=True,
-    error_model="numpy",
-)
-def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  # type: ignore[no-untyped-def]
-    """P(q) (0 FREE, 1 COLLISION, 2 OUT_OF_VIEW) of each row of ``q_W`` (N, 3) in F_W.
-
-    ``prm``: the parameter vector (offsets ``P_*``); ``table``, ``row_table``: the
-    prepared frame's sparse tables of the reach image; ``depth``: its effective depth;
-    ``x_r``, ``y_r``: the normalised image coordinates of the pixel columns and rows;
-    ``log2``: floor(log2(k)) for k >= 1.
-    """
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
+    """:func:`check_kernel` into ``out`` (N,) int8: for the fused loops that call it."""
     n = q_W.shape[0]
-    out = np.full(n, _OUT_OF_VIEW, dtype=np.int8)
+    out[:] = _OUT_OF_VIEW
     H, W = depth.shape
     fx, fy, cx, cy = prm[P_CAM], prm[P_CAM + 1], prm[P_CAM + 2], prm[P_CAM + 3]
     min_r, max_r = prm[P_CAM + 4], prm[P_CAM + 5]
@@ -279,6 +272,34 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
                 if res == _COLLISION:
                     break
         out[m] = res
+
+
+@numba.njit(
+    int8[::1](
+        _in(float64, 2),
+        _in(float64, 1),
+        _in(float32, 4),
+        _in(float32, 3),
+        _in(float32, 2),
+        _in(float64, 1),
+        _in(float64, 1),
+        _in(int64, 1),
+        int64,
+    ),
+    cache=True,
+    nogil=True,
+    error_model="numpy",
+)
+def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  # type: ignore[no-untyped-def]
+    """P(q) (0 FREE, 1 COLLISION, 2 OUT_OF_VIEW) of each row of ``q_W`` (N, 3) in F_W.
+
+    ``prm``: the parameter vector (offsets ``P_*``); ``table``, ``row_table``: the
+    prepared frame's sparse tables of the reach image; ``depth``: its effective depth;
+    ``x_r``, ``y_r``: the normalised image coordinates of the pixel columns and rows;
+    ``log2``: floor(log2(k)) for k >= 1.
+    """
+    out = np.empty(q_W.shape[0], dtype=np.int8)
+    check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
     return out
 
 
@@ -353,6 +374,31 @@ def cell_keys_kernel(p, cell):  # type: ignore[no-untyped-def]
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def nearest_d2(qx, qy, qz, pts, keys, cell):  # type: ignore[no-untyped-def]
+    """The squared distance from (qx, qy, qz) to the nearest of ``pts`` in the 27 cubes around its own.
+
+    See :func:`nearest_within_kernel`; +inf when those cubes hold none.
+    """
+    cx = int64(math.floor(qx / cell)) + _KEY_OFFSET
+    cy = int64(math.floor(qy / cell)) + _KEY_OFFSET
+    cz = int64(math.floor(qz / cell)) + _KEY_OFFSET
+    best = math.inf
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            # the three cubes stacked along z are consecutive in key order
+            column = ((cx + dx) << (2 * _KEY_BITS)) | ((cy + dy) << _KEY_BITS)
+            last = column | (cz + 1)
+            i = np.searchsorted(keys, column | (cz - 1))
+            while i < keys.shape[0] and keys[i] <= last:
+                ex, ey, ez = pts[i, 0] - qx, pts[i, 1] - qy, pts[i, 2] - qz
+                d2 = ex * ex + ey * ey + ez * ez
+                if d2 < best:
+                    best = d2
+                i += 1
+    return best
+
+
 @numba.njit(float64[::1](_in(float64, 2), _in(float64, 2), _in(int64, 1), float64, float64), cache=True, nogil=True)
 def nearest_within_kernel(q, pts, keys, cell, upper):  # type: ignore[no-untyped-def]
     """Distance from each query (M, 3) to the nearest of ``pts`` (N, 3), +inf unless < ``upper``.
@@ -367,23 +413,7 @@ def nearest_within_kernel(q, pts, keys, cell, upper):  # type: ignore[no-untyped
     out = np.empty(m)
     upper2 = upper * upper
     for a in range(m):
-        qx, qy, qz = q[a, 0], q[a, 1], q[a, 2]
-        cx = int64(math.floor(qx / cell)) + _KEY_OFFSET
-        cy = int64(math.floor(qy / cell)) + _KEY_OFFSET
-        cz = int64(math.floor(qz / cell)) + _KEY_OFFSET
-        best = math.inf
-        for dx in range(-1, 2):
-            for dy in range(-1, 2):
-                # the three cubes stacked along z are consecutive in key order
-                column = ((cx + dx) << (2 * _KEY_BITS)) | ((cy + dy) << _KEY_BITS)
-                last = column | (cz + 1)
-                i = np.searchsorted(keys, column | (cz - 1))
-                while i < keys.shape[0] and keys[i] <= last:
-                    ex, ey, ez = pts[i, 0] - qx, pts[i, 1] - qy, pts[i, 2] - qz
-                    d2 = ex * ex + ey * ey + ez * ez
-                    if d2 < best:
-                        best = d2
-                    i += 1
+        best = nearest_d2(q[a, 0], q[a, 1], q[a, 2], pts, keys, cell)
         out[a] = math.sqrt(best) if best < upper2 else math.inf
     return out
 
@@ -449,3 +479,172 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
             for i in range(H):
                 rows[k, j, i] = np.inf
     return reach, table, rows
+
+
+@numba.njit(cache=True, nogil=True)
+def _cube_keys(p, cell):  # type: ignore[no-untyped-def]
+    """:func:`cell_keys_kernel`'s keys, for the loops that call it."""
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        cx = int64(math.floor(p[k, 0] / cell)) + _KEY_OFFSET
+        cy = int64(math.floor(p[k, 1] / cell)) + _KEY_OFFSET
+        cz = int64(math.floor(p[k, 2] / cell)) + _KEY_OFFSET
+        out[k] = (cx << (2 * _KEY_BITS)) | (cy << _KEY_BITS) | cz
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _voxel_keys(p, voxel):  # type: ignore[no-untyped-def]
+    """(keys, ok): ``floor(p / voxel)`` packed as :meth:`app.perception.memory.PointMemory.add_returns` packs it.
+
+    ``ok`` is False when a component falls outside the 21 bits (or is NaN).
+    """
+    n = p.shape[0]
+    keys = np.empty(n, dtype=np.int64)
+    lim = float(_KEY_OFFSET)
+    for k in range(n):
+        key = int64(0)
+        for c in range(3):
+            f = math.floor(p[k, c] / voxel)
+            if not (f >= -lim and f < lim):
+                return keys, False
+            key = (key << _KEY_BITS) | (int64(f) + _KEY_OFFSET)
+        keys[k] = key
+    return keys, True
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_of_each_key(keys, order):  # type: ignore[no-untyped-def]
+    """The index of the first occurrence of each distinct key, in key order (``order`` sorts ``keys``)."""
+    out = np.empty(order.shape[0], dtype=np.int64)
+    m = 0
+    i = 0
+    while i < order.shape[0]:
+        key = keys[order[i]]
+        first = order[i]
+        i += 1
+        while i < order.shape[0] and keys[order[i]] == key:
+            if order[i] < first:
+                first = order[i]
+            i += 1
+        out[m] = first
+        m += 1
+    return out[:m]
+
+
+@numba.njit(
+    types.Tuple((float64[:, ::1], float64[::1], float64[:, ::1], int64[::1], numba.boolean))(
+        _in(float64, 2), _in(float64, 2), _in(float64, 1), float64, float64, float64, float64
+    ),
+    cache=True,
+    nogil=True,
+)
+def memory_add_kernel(new, old_pts, old_stamps, t, keep_s, voxel, cell):  # type: ignore[no-untyped-def]
+    """(points, stamps, grid points, grid keys, ok) of :meth:`app.perception.memory.PointMemory.add_returns`.
+
+    The returns ``new`` (N, 3) seen at ``t`` and the kept points younger than
+    ``keep_s``, one a ``voxel`` cube: the first of each cube with the new ones first,
+    in the order of the cubes' packed keys (what ``np.unique(key,
+    return_index=True)`` picks). While the kept points are in that order (as this
+    leaves them), only the new ones are sorted, and the two merged. Then the search
+    grid for cubes of side ``cell`` (:meth:`~app.perception.memory.PointMemory.grid`):
+    the points sorted by cube key (any order within a cube: the search takes the
+    minimum). ``ok`` is False when a point lies too far from the origin to index.
+    """
+    lim = t - keep_s
+    n_new = new.shape[0]
+    n_young = 0
+    for i in range(old_stamps.shape[0]):
+        if old_stamps[i] >= lim:
+            n_young += 1
+    young = np.empty((n_young, 3))
+    young_t = np.empty(n_young)
+    j = 0
+    for i in range(old_stamps.shape[0]):
+        if old_stamps[i] >= lim:
+            young[j, 0], young[j, 1], young[j, 2] = old_pts[i, 0], old_pts[i, 1], old_pts[i, 2]
+            young_t[j] = old_stamps[i]
+            j += 1
+    k_new, ok_new = _voxel_keys(new, voxel)
+    k_old, ok_old = _voxel_keys(young, voxel)
+    if not (ok_new and ok_old):
+        return np.empty((0, 3)), np.empty(0), np.empty((0, 3)), np.empty(0, dtype=np.int64), False
+    sorted_old = True
+    for i in range(1, n_young):
+        if k_old[i] <= k_old[i - 1]:
+            sorted_old = False
+            break
+    n = n_new + n_young
+    # picks: indices into the concatenation [new, young], in key order
+    if sorted_old:
+        fn = _first_of_each_key(k_new, np.argsort(k_new))
+        pick = np.empty(fn.shape[0] + n_young, dtype=np.int64)
+        a, b, m = 0, 0, 0
+        while a < fn.shape[0] or b < n_young:
+            if b >= n_young or (a < fn.shape[0] and k_new[fn[a]] <= k_old[b]):
+                if b < n_young and k_new[fn[a]] == k_old[b]:
+                    b += 1  # the newer sighting of that cube stays
+                pick[m] = fn[a]
+                a += 1
+            else:
+                pick[m] = n_new + b
+                b += 1
+            m += 1
+        pick = pick[:m]
+    else:
+        keys = np.empty(n, dtype=np.int64)
+        keys[:n_new] = k_new
+        keys[n_new:] = k_old
+        pick = _first_of_each_key(keys, np.argsort(keys))
+    m = pick.shape[0]
+    pts = np.empty((m, 3))
+    stamps = np.empty(m)
+    for i in range(m):
+        s = pick[i]
+        if s < n_new:
+            pts[i, 0], pts[i, 1], pts[i, 2] = new[s, 0], new[s, 1], new[s, 2]
+            stamps[i] = t
+        else:
+            s -= n_new
+            pts[i, 0], pts[i, 1], pts[i, 2] = young[s, 0], young[s, 1], young[s, 2]
+            stamps[i] = young_t[s]
+    gk = _cube_keys(pts, cell)
+    order = np.argsort(gk)
+    gpts = np.empty((m, 3))
+    gkeys = np.empty(m, dtype=np.int64)
+    for i in range(m):
+        s = order[i]
+        gpts[i, 0], gpts[i, 1], gpts[i, 2] = pts[s, 0], pts[s, 1], pts[s, 2]
+        gkeys[i] = gk[s]
+    return pts, stamps, gpts, gkeys, True
+
+
+@numba.njit(
+    numba.boolean[::1](types.Array(int8, 1, "A", readonly=True), int64, int64, int64, int64, int64),
+    cache=True,
+    nogil=True,
+)
+def margin_kernel(states, planes, steps, dirs, margin_steps, margin_planes):  # type: ignore[no-untyped-def]
+    """Which escape candidates are FREE (0) with their margins (:func:`app.perception.escape.free_with_margin`).
+
+    ``states`` in layout order (plane, ring, direction); a candidate's margin is the
+    ``margin_steps`` rings beyond it in its plane and direction and the same
+    candidate in the ``margin_planes`` planes after its own, all inside the layout.
+    """
+    out = np.zeros(planes * steps * dirs, dtype=np.bool_)
+    for p in range(planes - margin_planes):
+        for k in range(steps - margin_steps):
+            for d in range(dirs):
+                ok = True
+                for j in range(margin_steps + 1):
+                    if states[(p * steps + k + j) * dirs + d] != 0:
+                        ok = False
+                        break
+                if ok:
+                    for j in range(1, margin_planes + 1):
+                        if states[((p + j) * steps + k) * dirs + d] != 0:
+                            ok = False
+                            break
+                out[(p * steps + k) * dirs + d] = ok
+    return out

@@ -26,13 +26,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
-from app.perception.kernels import block_returns_kernel, cell_keys_kernel, nearest_within_kernel
+from app.perception.kernels import block_returns_kernel, cell_keys_kernel, memory_add_kernel, nearest_within_kernel
 
 __all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
-# voxel keys packed into one int64: 21 bits a component (+-1e6 voxels: +-100 km at 0.1 m)
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
+# a search grid's cubes are larger than its bound by far more than rounding
+_GRID_GROWTH = 1.0 + 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,23 +84,42 @@ class PointMemory:
         t = float(stamp_s)
         if not math.isfinite(t):
             raise PerceptionError(f"frame stamp must be finite, got {stamp_s!r}")
-        young = self.stamps_s >= t - self.keep_s
-        pts = np.concatenate([new, self.points_W[young]])
-        stamps = np.concatenate([np.full(new.shape[0], t), self.stamps_s[young]])
-        if pts.shape[0] == 0:
-            return replace(self, points_W=np.empty((0, 3)), stamps_s=np.empty(0))
-        k = np.floor(pts / self.voxel_m).astype(np.int64) + _OFFSET
-        if int(k.min()) < 0 or int(k.max()) >= (1 << _BITS):
+        pts = np.asarray(new, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise PerceptionError(f"returns must be an (N, 3) array, got shape {pts.shape}")
+        # the first of each voxel, the new frame's points first, so the newest stays;
+        # and the search grid of the radius (:meth:`grid`), built in the same pass
+        cell = self.radius_m * _GRID_GROWTH
+        kept, stamps, grid_pts, grid_keys, ok = memory_add_kernel(
+            pts, self.points_W, self.stamps_s, t, self.keep_s, self.voxel_m, cell
+        )
+        if not ok:
             raise PerceptionError("point memory: a return lies too far from the origin to index")
-        key = (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
-        # the first of each voxel: the new frame's points come first, so the newest stays
-        _, first = np.unique(key, return_index=True)
-        return replace(self, points_W=pts[first], stamps_s=stamps[first])
+        out = replace(self, points_W=kept, stamps_s=stamps)
+        out._grids[float(self.radius_m)] = (cell, grid_pts, grid_keys)
+        return out
 
     @cached_property
     def _grids(self) -> dict[float, tuple[float, NDArray[np.float64], NDArray[np.int64]]]:
         # per search bound: (cube side, points sorted by cube, their cube keys)
         return {}
+
+    def grid(self, upper_m: float) -> tuple[float, NDArray[np.float64], NDArray[np.int64]]:
+        """(cube side, points sorted by cube, their cube keys) of the search within ``upper_m``.
+
+        The cubes are larger than the bound by far more than rounding, so a point
+        nearer than it is never more than one cube away on any axis
+        (:func:`app.perception.kernels.nearest_within_kernel`). Built once per memory
+        and bound.
+        """
+        upper = float(upper_m)
+        grid = self._grids.get(upper)
+        if grid is None:
+            cell = upper * _GRID_GROWTH
+            keys = cell_keys_kernel(self.points_W, cell)
+            order = np.argsort(keys, kind="stable")
+            grid = self._grids[upper] = (cell, np.ascontiguousarray(self.points_W[order]), keys[order])
+        return grid
 
     def distance(self, q_W: ArrayLike, upper_m: float) -> NDArray[np.float64]:
         """Distance (M,) from each query point (M, 3) to the nearest point kept, metres.
@@ -118,15 +136,7 @@ class PointMemory:
             raise PerceptionError(f"upper_m must be > 0, got {upper_m!r}")
         if len(self) == 0 or q.shape[0] == 0:
             return np.full(q.shape[0], np.inf)
-        grid = self._grids.get(upper)
-        if grid is None:
-            # larger than the bound by far more than rounding: a point nearer than it
-            # is never more than one cube away on any axis
-            cell = upper * (1.0 + 1e-6)
-            keys = cell_keys_kernel(self.points_W, cell)
-            order = np.argsort(keys, kind="stable")
-            grid = self._grids[upper] = (cell, np.ascontiguousarray(self.points_W[order]), keys[order])
-        cell, pts, keys = grid
+        cell, pts, keys = self.grid(upper)
         return nearest_within_kernel(q, pts, keys, cell, upper)
 
 

@@ -116,7 +116,7 @@ from app.errors import PlanningError
 from app.frames import rot_z
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
-from app.perception.escape import EscapeDirection, EscapeResult, escape_candidates, free_with_margin, rank_candidates
+from app.perception.escape import EscapeDirection, EscapeLayout, EscapeResult, free_with_margin, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
 from app.planning.kernels import trail_pick_kernel
 from app.planning.lqr import LawMode, design
@@ -393,6 +393,7 @@ class HybridPlanner:
         if self.yawing and shield.facing is not ShieldFacing.HEADING:
             shield = shield.model_copy(update={"facing": ShieldFacing.HEADING})
         self.checker = CollisionChecker(camera, shield)
+        self._escape_layout = EscapeLayout.of(ecfg)
         # the near field of a level camera at the planner's heading, and how far a
         # sample's shield plane lies ahead of the lens (for the climb limit of :meth:`_near_climb`)
         self._near_m = near_field_depth_m(camera, shield, rot_z(float(yaw_rad)))
@@ -1027,7 +1028,7 @@ class HybridPlanner:
         candidate is FREE.
         """
         ecfg = self.cfg.escape
-        pts, dirs, dist = escape_candidates(q_collision_W, ecfg)
+        pts, dirs, dist = self._escape_layout.candidates(q_collision_W)
         states = self.checker.check(frame, pts)
         memory_W = np.array([m[1] for m in state.memory]).reshape(-1, 3) if state.memory else None
         order = rank_candidates(pts, dist, ecfg, state.goal.p_W[1:], memory_W)

@@ -3,13 +3,16 @@
 The saturated rollout, the heading profile and the trail are scalar recurrences
 (each sample depends on the one before), so numpy cannot vectorise them; in the
 interpreter the rollout cost about 6 us a sample, the largest part of a plan cycle.
-The verdicts of :func:`app.planning.patches.check_rollouts` are a short scan per
-rollout, where numpy's per-call cost dominated. All are compiled ahead of their
-first call (the signatures are given, and the machine code is cached beside the
-module), allocate nothing beyond their outputs and release the GIL, so the setpoint
-streamer's thread runs while they do. The arithmetic is the interpreter's, operation
-for operation: IEEE double precision with no reassociation or fused multiply-add
-(numba's default), so the results are the same floats the Python loops gave.
+The check of :func:`app.planning.patches.check_rollouts` (the shields, the near
+field, the memory's distances and the verdicts, :func:`check_rollouts_kernel`) is
+one pass, where about twenty array operations cost a few microseconds each
+whatever their size; :func:`seen_add_kernel` merges a frame's returns into the
+seen map. All are compiled ahead of their first call (the signatures are given,
+and the machine code is cached beside the module), allocate only their outputs and
+a few scratch arrays, and release the GIL, so the setpoint streamer's thread runs
+while they do. The arithmetic is the interpreter's, operation for operation: IEEE
+double precision with no reassociation or fused multiply-add (numba's default), so
+the results are the same floats the Python loops gave.
 
 Inputs are checked by the callers (:meth:`app.planning.patches.RolloutEngine.rollout`,
 :func:`app.planning.patches.follow_yaw`, :func:`app.planning.patches.check_rollouts`);
@@ -24,6 +27,8 @@ import numba
 import numpy as np
 from numba import float64, int8, int64, types
 
+from app.perception.kernels import P_COVER, P_P_WC, P_PSI, P_R_SW, P_R_WC, check_into, nearest_d2
+
 __all__ = [
     "rollout_kernel",
     "follow_yaw_kernel",
@@ -32,6 +37,8 @@ __all__ = [
     "s_curve_kernel",
     "seen_distance_kernel",
     "polyline_head_kernel",
+    "check_rollouts_kernel",
+    "seen_add_kernel",
 ]
 
 _vec = float64[::1]
@@ -220,33 +227,9 @@ def trail_pick_kernel(p, last, step2):  # type: ignore[no-untyped-def]
     return out[:m]
 
 
-@numba.njit(
-    int64[:, ::1](
-        types.Array(int8, 1, "A", readonly=True),
-        types.Array(int8, 1, "A", readonly=True),
-        _in_mat,
-        _in_mat,
-        _in_vec,
-        types.Array(int64, 1, "A", readonly=True),
-        _in_vec,
-    ),
-    cache=True,
-    nogil=True,
-)
-def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # type: ignore[no-untyped-def]
-    """Per rollout (its samples consecutive, ``lengths`` of them): (state, index, blind, remembered).
-
-    The rule of :func:`app.planning.patches.check_rollouts`: a leading sample is blind
-    (skipped) while it is OUT_OF_VIEW (2), in the camera's near field (``near`` 1 or
-    2, :meth:`app.perception.collision.CollisionChecker.near_field_kind`) and within
-    the half-shield box ahead of the capture point (``off``) or of the rollout's start
-    (``off0``); the first later sample that is not FREE (0) decides, unless a sample
-    comes too near a remembered return first (``d_mem``: distances to it, empty for
-    no memory). A rollout blind all the way that has a sample near only by its body
-    sphere (``near`` 2, beside the view's edge) is OUT_OF_VIEW at the first such
-    sample: nothing of it was seen. ``prm``: (half psi_x, half psi_y, half psi_z,
-    memory radius). ``index`` is -1 for FREE.
-    """
+@numba.njit(cache=True, nogil=True)
+def rollout_verdicts(states, near, off, off0, d_mem, lengths, prm):  # type: ignore[no-untyped-def]
+    """:func:`rollout_verdicts_kernel`, for the fused check that calls it."""
     hx, hy, hz, r_mem = prm[0], prm[1], prm[2], prm[3]
     use_mem = d_mem.shape[0] > 0
     out = np.empty((lengths.shape[0], 4), dtype=np.int64)
@@ -288,6 +271,36 @@ def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # ty
         out[m, 2] = blind
         s += n
     return out
+
+
+@numba.njit(
+    int64[:, ::1](
+        types.Array(int8, 1, "A", readonly=True),
+        types.Array(int8, 1, "A", readonly=True),
+        _in_mat,
+        _in_mat,
+        _in_vec,
+        types.Array(int64, 1, "A", readonly=True),
+        _in_vec,
+    ),
+    cache=True,
+    nogil=True,
+)
+def rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm):  # type: ignore[no-untyped-def]
+    """Per rollout (its samples consecutive, ``lengths`` of them): (state, index, blind, remembered).
+
+    The rule of :func:`app.planning.patches.check_rollouts`: a leading sample is blind
+    (skipped) while it is OUT_OF_VIEW (2), in the camera's near field (``near`` 1 or
+    2, :meth:`app.perception.collision.CollisionChecker.near_field_kind`) and within
+    the half-shield box ahead of the capture point (``off``) or of the rollout's start
+    (``off0``); the first later sample that is not FREE (0) decides, unless a sample
+    comes too near a remembered return first (``d_mem``: distances to it, empty for
+    no memory). A rollout blind all the way that has a sample near only by its body
+    sphere (``near`` 2, beside the view's edge) is OUT_OF_VIEW at the first such
+    sample: nothing of it was seen. ``prm``: (half psi_x, half psi_y, half psi_z,
+    memory radius). ``index`` is -1 for FREE.
+    """
+    return rollout_verdicts(states, near, off, off0, d_mem, lengths, prm)
 
 
 @numba.njit(
@@ -334,6 +347,31 @@ def s_curve_kernel(v0, a0, T, a_lim, j, drag, onset):  # type: ignore[no-untyped
     return ss[:m].copy(), vs[:m].copy(), ap[:m].copy()
 
 
+@numba.njit(cache=True, nogil=True)
+def seen_distance_one(x, y, z, keys, cell, z_m, band, upper, bits, offset):  # type: ignore[no-untyped-def]
+    """:func:`seen_distance_kernel` of one point (x, y, z)."""
+    if abs(z - z_m) > band:
+        return np.inf
+    n = keys.shape[0]
+    r = int(math.ceil(upper / cell))
+    bx = int(math.floor(x / cell)) + offset
+    by = int(math.floor(y / cell)) + offset
+    best = np.inf
+    for dx in range(-r, r + 1):
+        # a row of the square is a run of consecutive keys: one search, then a scan
+        kx = bx + dx
+        first = (kx << bits) | (by - r)
+        last = (kx << bits) | (by + r)
+        p = np.searchsorted(keys, first)
+        while p < n and keys[p] <= last:
+            ky = keys[p] - (kx << bits)
+            d = math.hypot((kx - offset + 0.5) * cell - x, (ky - offset + 0.5) * cell - y)
+            if d < best:
+                best = d
+            p += 1
+    return best if best < upper else np.inf
+
+
 @numba.njit(
     float64[::1](_in_mat, types.Array(int64, 1, "C", readonly=True), float64, float64, float64, float64, int64, int64),
     cache=True,
@@ -347,31 +385,10 @@ def seen_distance_kernel(q, keys, cell, z_m, band, upper, bits, offset):  # type
     """
     m = q.shape[0]
     out = np.full(m, np.inf)
-    n = keys.shape[0]
-    if n == 0:
+    if keys.shape[0] == 0:
         return out
-    r = int(math.ceil(upper / cell))
     for i in range(m):
-        x, y, z = q[i, 0], q[i, 1], q[i, 2]
-        if abs(z - z_m) > band:
-            continue
-        bx = int(math.floor(x / cell)) + offset
-        by = int(math.floor(y / cell)) + offset
-        best = np.inf
-        for dx in range(-r, r + 1):
-            # a row of the square is a run of consecutive keys: one search, then a scan
-            kx = bx + dx
-            first = (kx << bits) | (by - r)
-            last = (kx << bits) | (by + r)
-            p = np.searchsorted(keys, first)
-            while p < n and keys[p] <= last:
-                ky = keys[p] - (kx << bits)
-                d = math.hypot((kx - offset + 0.5) * cell - x, (ky - offset + 0.5) * cell - y)
-                if d < best:
-                    best = d
-                p += 1
-        if best < upper:
-            out[i] = best
+        out[i] = seen_distance_one(q[i, 0], q[i, 1], q[i, 2], keys, cell, z_m, band, upper, bits, offset)
     return out
 
 
@@ -394,3 +411,175 @@ def polyline_head_kernel(P):  # type: ignore[no-untyped-def]
                 found = True
             total += length
     return u, total
+
+
+# layout of the parameter vector of :func:`check_rollouts_kernel`
+F_P_WB = 0  # (3,): the vehicle's position at capture, F_W
+F_NEAR_DEPTH = 3  # the near field's depth (``PreparedFrame.near_edges_depth_m``)
+F_NEAR_EDGES = 4  # sin, cos of the near field's horizontal and vertical edge angles
+F_HALF_PSI = 8  # (3,): half the shield's psi_x, psi_y, psi_z
+F_R_MEM = 11  # the point memory's radius
+F_USE_MEM = 12  # 1: a point memory is consulted
+F_MEM_CELL = 13  # the side of its grid's cubes
+F_USE_SEEN = 14  # 1: the seen map is consulted too
+F_SEEN = 15  # the seen map's cell, altitude, band, key bits and key offset
+N_F_PARAMS = 20
+
+_in_i64 = types.Array(int64, 1, "A", readonly=True)
+
+
+@numba.njit(
+    types.Tuple((int8[::1], int64[:, ::1]))(
+        _in_mat,
+        _in_i64,
+        _in_vec,
+        types.Array(numba.float32, 4, "A", readonly=True),
+        types.Array(numba.float32, 3, "A", readonly=True),
+        types.Array(numba.float32, 2, "A", readonly=True),
+        _in_vec,
+        _in_vec,
+        _in_i64,
+        int64,
+        _in_vec,
+        _in_mat,
+        _in_i64,
+        types.Array(int64, 1, "C", readonly=True),
+    ),
+    cache=True,
+    nogil=True,
+    error_model="numpy",
+)
+def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, log2, block_px, fprm, mem_pts, mem_keys, seen_keys):  # type: ignore[no-untyped-def]
+    """(per-sample states, per-rollout verdicts) of :func:`app.planning.patches.check_rollouts`, in one pass.
+
+    ``p`` (M, 3): the rollouts' samples, consecutive, ``lengths`` of them each. The
+    states are :func:`app.perception.kernels.check_kernel`'s (``prm`` to
+    ``block_px`` its arguments); for each sample, in the same loop, the near field's
+    kind (:meth:`app.perception.collision.CollisionChecker.near_field_kind`), its
+    offsets in the shield frame from the capture point and from its rollout's
+    start, and, with a memory (``fprm``, offsets ``F_*``), its distance to the nearest
+    remembered return (``mem_pts`` sorted by their cube ``mem_keys``,
+    :meth:`app.perception.memory.PointMemory.grid`), lowered to the seen map's
+    (``seen_keys``, :meth:`app.planning.route.SeenMap.distance_xy`) in the near field
+    and at each start. The verdicts are :func:`rollout_verdicts_kernel`'s. Each
+    float is computed by the operations of the numpy code this replaces, in its
+    order.
+    """
+    m_all = p.shape[0]
+    states = np.empty(m_all, dtype=np.int8)
+    check_into(p, prm, table, row_table, depth, x_r, y_r, log2, block_px, states)
+    near = np.zeros(m_all, dtype=np.int8)
+    off = np.empty((m_all, 3))
+    off0 = np.empty((m_all, 3))
+    psi_x = prm[P_PSI]
+    cover = prm[P_COVER]
+    o0, o1, o2 = prm[P_P_WC], prm[P_P_WC + 1], prm[P_P_WC + 2]
+    c0, c1, c2 = prm[P_R_WC + 2], prm[P_R_WC + 5], prm[P_R_WC + 8]  # the optical axis in F_S
+    near_depth = fprm[F_NEAR_DEPTH]
+    sin_h, cos_h = fprm[F_NEAR_EDGES], fprm[F_NEAR_EDGES + 1]
+    sin_v, cos_v = fprm[F_NEAR_EDGES + 2], fprm[F_NEAR_EDGES + 3]
+    b0, b1, b2 = fprm[F_P_WB], fprm[F_P_WB + 1], fprm[F_P_WB + 2]
+    R = prm[P_R_SW : P_R_SW + 9]
+    start = 0
+    for m in range(lengths.shape[0]):
+        s0, s1, s2 = p[start, 0], p[start, 1], p[start, 2]
+        for a in range(start, start + lengths[m]):
+            q0, q1, q2 = p[a, 0], p[a, 1], p[a, 2]
+            # into F_S, from the camera
+            r0 = q0 * R[0] + q1 * R[1] + q2 * R[2] - o0
+            r1 = q0 * R[3] + q1 * R[4] + q2 * R[5] - o1
+            r2 = q0 * R[6] + q1 * R[7] + q2 * R[8] - o2
+            # optical depth of the square's plane
+            z = (r0 * c0 + r1 * c1 + r2 * c2) + psi_x * c0
+            if z < near_depth:
+                near[a] = 1
+            elif cover > 0.0 and (r0 * sin_h - abs(r1) * cos_h < cover or r0 * sin_v - abs(r2) * cos_v < cover):
+                near[a] = 2
+            d0, d1, d2 = q0 - b0, q1 - b1, q2 - b2
+            off[a, 0] = d0 * R[0] + d1 * R[1] + d2 * R[2]
+            off[a, 1] = d0 * R[3] + d1 * R[4] + d2 * R[5]
+            off[a, 2] = d0 * R[6] + d1 * R[7] + d2 * R[8]
+            e0, e1, e2 = q0 - s0, q1 - s1, q2 - s2
+            off0[a, 0] = e0 * R[0] + e1 * R[1] + e2 * R[2]
+            off0[a, 1] = e0 * R[3] + e1 * R[4] + e2 * R[5]
+            off0[a, 2] = e0 * R[6] + e1 * R[7] + e2 * R[8]
+        start += lengths[m]
+    r_mem = fprm[F_R_MEM]
+    if fprm[F_USE_MEM] > 0.0:
+        d_mem = np.empty(m_all)
+        cell, r2 = fprm[F_MEM_CELL], r_mem * r_mem
+        for a in range(m_all):
+            best = nearest_d2(p[a, 0], p[a, 1], p[a, 2], mem_pts, mem_keys, cell)
+            d_mem[a] = math.sqrt(best) if best < r2 else math.inf
+        if fprm[F_USE_SEEN] > 0.0:
+            cell, z_m, band = fprm[F_SEEN], fprm[F_SEEN + 1], fprm[F_SEEN + 2]
+            bits, offset = int64(fprm[F_SEEN + 3]), int64(fprm[F_SEEN + 4])
+            start = 0
+            for m in range(lengths.shape[0]):
+                for a in range(start, start + lengths[m]):
+                    if near[a] != 0 or a == start:
+                        d = seen_distance_one(p[a, 0], p[a, 1], p[a, 2], seen_keys, cell, z_m, band, r_mem, bits, offset)
+                        if d < d_mem[a]:
+                            d_mem[a] = d
+                start += lengths[m]
+    else:
+        d_mem = np.empty(0)
+    vprm = np.empty(4)
+    vprm[0], vprm[1], vprm[2], vprm[3] = fprm[F_HALF_PSI], fprm[F_HALF_PSI + 1], fprm[F_HALF_PSI + 2], r_mem
+    return states, rollout_verdicts(states, near, off, off0, d_mem, lengths, vprm)
+
+
+@numba.njit(
+    types.Tuple((int64[::1], numba.boolean))(_in_mat, types.Array(int64, 1, "A", readonly=True), float64, float64, float64, int64, int64),
+    cache=True,
+    nogil=True,
+)
+def seen_add_kernel(p, keys, cell, z_m, band, bits, offset):  # type: ignore[no-untyped-def]
+    """(keys, ok): the sorted distinct cell keys of ``keys`` and of the points ``p`` (N, 3) within ``band`` of ``z_m``.
+
+    What :meth:`app.planning.route.SeenMap.add` keeps (``np.union1d`` of the two).
+    While ``keys`` are sorted and distinct (as this leaves them), only the new keys
+    are sorted, and the two merged. ``ok`` is False when a point lies too far from
+    the origin to index (or is NaN).
+    """
+    n = p.shape[0]
+    new = np.empty(n, dtype=np.int64)
+    m = 0
+    lim = float(1 << bits)
+    for i in range(n):
+        if not (abs(p[i, 2] - z_m) <= band):
+            continue
+        fx = math.floor(p[i, 0] / cell) + offset
+        fy = math.floor(p[i, 1] / cell) + offset
+        if not (fx >= 0.0 and fx < lim and fy >= 0.0 and fy < lim):
+            return keys.copy(), False
+        new[m] = (int64(fx) << bits) | int64(fy)
+        m += 1
+    new = np.sort(new[:m])
+    distinct = True
+    for i in range(1, keys.shape[0]):
+        if keys[i] <= keys[i - 1]:
+            distinct = False
+            break
+    if not distinct:
+        both = np.empty(keys.shape[0] + m, dtype=np.int64)
+        both[: keys.shape[0]] = keys
+        both[keys.shape[0] :] = new
+        new = np.sort(both)
+        m = new.shape[0]
+        old = np.empty(0, dtype=np.int64)
+    else:
+        old = keys
+    out = np.empty(old.shape[0] + m, dtype=np.int64)
+    a, b, k = 0, 0, 0
+    while a < m or b < old.shape[0]:
+        if b >= old.shape[0] or (a < m and new[a] < old[b]):
+            key = new[a]
+            a += 1
+        else:
+            key = old[b]
+            b += 1
+        if k == 0 or out[k - 1] != key:
+            out[k] = key
+            k += 1
+    return out[:k].copy(), True

@@ -41,15 +41,25 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from app.config import LimitsConfig, PlannerConfig, ShieldConfig
-from app.errors import PlanningError
+from app.errors import PerceptionError, PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
 from app.perception.memory import PointMemory
 from app.planning.kernels import (
+    F_HALF_PSI,
+    F_MEM_CELL,
+    F_NEAR_DEPTH,
+    F_NEAR_EDGES,
+    F_P_WB,
+    F_R_MEM,
+    F_SEEN,
+    F_USE_MEM,
+    F_USE_SEEN,
+    N_F_PARAMS,
+    check_rollouts_kernel,
     follow_yaw_kernel,
     polyline_head_kernel,
     rollout_kernel,
-    rollout_verdicts_kernel,
     s_curve_kernel,
 )
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
@@ -303,36 +313,48 @@ def check_rollouts(
         return []
     lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
     p_all = np.concatenate([r.p_W for r in rollouts])
-    states_all = checker.check(frame, p_all)
-    r_mem = memory.radius_m if memory is not None else 0.0
-    d_mem = memory.distance(p_all, r_mem) if memory is not None else None
+    if not np.isfinite(p_all).all():
+        raise PerceptionError("q_W contains NaN or inf")
     pf = checker.prepare(frame)
     sh = checker.shield
-    R_WS = pf.R_WS
-    near_all = checker.near_field_kind(frame, p_all)
-    if d_mem is not None and seen_map is not None and len(seen_map):
-        # the near field (and each rollout's start, the rule's reference) against
-        # everything seen near the cruise altitude since take-off
-        ask = near_all != 0
-        ask[np.cumsum(lengths) - lengths] = True
-        idx = np.flatnonzero(ask)
-        d_mem = d_mem.copy()
-        d_mem[idx] = np.minimum(d_mem[idx], seen_map.distance_xy(p_all[idx], r_mem))
-    # offsets sideways and vertically in the shield frame (F_W for the thesis's shield)
-    off = (p_all - frame.p_WB_W) @ R_WS
-    # ... and that stay in front of the vehicle: within half a shield of where it was
-    # at capture, or of the rollout's start (the queued end, checked with the patch
-    # that ends there), sideways and vertically, so that a sideways move is never
-    # flown blind (the autopilot lags the plan by tenths of a metre in a turn, which
-    # would otherwise make every rollout from the queued end leave the view)
-    p_start = np.repeat(np.stack([r.p_W[0] for r in rollouts]), lengths, axis=0)
-    off0 = (p_all - p_start) @ R_WS
-    # ... and not behind either: a rollout along the shield's -x axis (away from where
-    # the camera looks, as after a yaw scan turned it) stays within half a shield
-    # sideways of where it starts, and is blind all the way (the box test and the
-    # verdicts: :func:`app.planning.kernels.rollout_verdicts_kernel`)
-    prm = np.array([0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m, r_mem])
-    verdicts = rollout_verdicts_kernel(states_all, near_all, off, off0, _NO_DISTANCES if d_mem is None else d_mem, lengths, prm)
+    fprm = np.zeros(N_F_PARAMS)
+    fprm[F_P_WB : F_P_WB + 3] = frame.p_WB_W
+    fprm[F_NEAR_DEPTH] = pf.near_edges_depth_m
+    a_h, a_v = pf.near_edges_rad
+    fprm[F_NEAR_EDGES : F_NEAR_EDGES + 4] = (math.sin(a_h), math.cos(a_h), math.sin(a_v), math.cos(a_v))
+    # the blind box: within half a shield of where the vehicle was at capture, or of
+    # the rollout's start (the queued end, checked with the patch that ends there),
+    # sideways and vertically, so that a sideways move is never flown blind (the
+    # autopilot lags the plan by tenths of a metre in a turn, which would otherwise
+    # make every rollout from the queued end leave the view); and not behind either:
+    # a rollout along the shield's -x axis (away from where the camera looks, as
+    # after a yaw scan turned it) stays within half a shield sideways of where it
+    # starts, and is blind all the way (:func:`app.planning.kernels.rollout_verdicts_kernel`)
+    fprm[F_HALF_PSI : F_HALF_PSI + 3] = (0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m)
+    mem_pts, mem_keys = _NO_POINTS, _NO_KEYS
+    seen_keys = _NO_KEYS
+    if memory is not None:
+        fprm[F_R_MEM] = memory.radius_m
+        fprm[F_USE_MEM] = 1.0
+        if len(memory):
+            fprm[F_MEM_CELL], mem_pts, mem_keys = memory.grid(memory.radius_m)
+        else:
+            fprm[F_MEM_CELL] = 1.0
+        if seen_map is not None and len(seen_map):
+            # the near field (and each rollout's start, the rule's reference) against
+            # everything seen near the cruise altitude since take-off
+            fprm[F_USE_SEEN] = 1.0
+            fprm[F_SEEN : F_SEEN + 5] = (seen_map.cell_m, seen_map.z_m, seen_map.band_m, SeenMap.KEY_BITS, SeenMap.KEY_OFFSET)
+            seen_keys = seen_map.keys
+    states_all, verdicts = check_rollouts_kernel(
+        p_all,
+        lengths,
+        *checker.kernel_inputs(frame),
+        fprm,
+        mem_pts,
+        mem_keys,
+        seen_keys,
+    )
     out: list[RolloutCheck] = []
     start = 0
     for (state, index, blind, remembered), n in zip(verdicts.tolist(), lengths.tolist()):
@@ -342,7 +364,8 @@ def check_rollouts(
     return out
 
 
-_NO_DISTANCES = np.empty(0)
+_NO_POINTS = np.empty((0, 3))
+_NO_KEYS = np.empty(0, dtype=np.int64)
 # how many times harder than a_max and j_max a stop may brake to end on its path
 STOP_MAX_BOOST = 3.0
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,7 +36,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from app.config import RouteConfig
 from app.errors import PlanningError
-from app.planning.kernels import seen_distance_kernel
+from app.planning.kernels import seen_add_kernel, seen_distance_kernel
 
 __all__ = ["Route", "SeenMap", "climb_limited", "find_route"]
 
@@ -69,6 +70,10 @@ class SeenMap:
     band_m: float
     keys: NDArray[np.int64] = field(default_factory=lambda: np.empty(0, dtype=np.int64))
 
+    # how a cell's indices are packed into a key (for the compiled searches)
+    KEY_BITS: ClassVar[int] = _BITS
+    KEY_OFFSET: ClassVar[int] = _OFFSET
+
     def __post_init__(self) -> None:
         if not (self.cell_m > 0 and self.band_m > 0 and math.isfinite(self.z_m)):
             raise PlanningError("seen map needs cell_m > 0, band_m > 0 and a finite altitude")
@@ -79,14 +84,9 @@ class SeenMap:
     def add(self, points_W: NDArray[np.float64]) -> "SeenMap":
         """This map with the returns ``points_W`` (N, 3, metres in F_W) in the band added."""
         p = np.asarray(points_W, dtype=float).reshape(-1, 3)
-        p = p[np.abs(p[:, 2] - self.z_m) <= self.band_m]
-        if p.shape[0] == 0:
-            return self
-        k = np.floor(p[:, :2] / self.cell_m).astype(np.int64) + _OFFSET
-        if int(k.min()) < 0 or int(k.max()) >= (1 << _BITS):
+        merged, ok = seen_add_kernel(p, self.keys, self.cell_m, self.z_m, self.band_m, _BITS, _OFFSET)
+        if not ok:
             raise PlanningError("seen map: a return lies too far from the origin to index")
-        new = (k[:, 0] << _BITS) | k[:, 1]
-        merged = np.union1d(self.keys, new)
         if merged.shape[0] == self.keys.shape[0]:
             return self
         return replace(self, keys=merged)

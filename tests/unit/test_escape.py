@@ -109,6 +109,25 @@ def test_margin_needs_the_next_ring_and_the_next_plane_free() -> None:
     np.testing.assert_array_equal(no_margin, states.reshape(-1) == free)
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_the_margin_is_the_and_of_the_shifted_layouts(seed) -> None:
+    # the definition, one shifted copy of the layout per margin step and plane
+    cfg = _thesis(step_m=0.25, reach_m=2.0, planes=3, margin_steps=seed % 3, margin_planes=seed // 2, directions=8)
+    rng = np.random.default_rng(seed)
+    states = rng.choice([0, 1, 2], size=(3, 8, 8), p=[0.8, 0.1, 0.1]).astype(np.int8)
+    free = states == 0
+    want = free.copy()
+    for j in range(1, cfg.margin_steps + 1):
+        want[:, : 8 - j] &= free[:, j:]
+        want[:, 8 - j :] = False
+    for j in range(1, cfg.margin_planes + 1):
+        want[: 3 - j] &= free[j:]
+        want[3 - j :] = False
+    np.testing.assert_array_equal(free_with_margin(states.reshape(-1), cfg), want.reshape(-1))
+    with pytest.raises(PerceptionError, match="one per candidate"):
+        free_with_margin(states.reshape(-1)[:-1], cfg)
+
+
 def test_ranking_prefers_the_way_back_toward_the_goal_line_and_avoids_remembered_points() -> None:
     cfg = _thesis(step_m=0.5, reach_m=1.0, goal_line_weight=0.5)
     q = np.array([2.0, 0.5, 1.5])  # left of the goal line y = 0

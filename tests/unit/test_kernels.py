@@ -13,14 +13,22 @@ from app.config import CameraConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker
 from app.perception.kernels import (
+    block_returns_kernel,
     cell_keys_kernel,
     check_kernel,
-    block_returns_kernel,
+    memory_add_kernel,
     nearest_within_kernel,
     reach_tables_kernel,
 )
 from app.perception.memory import frame_returns
-from app.planning.kernels import follow_yaw_kernel, rollout_kernel, rollout_verdicts_kernel, trail_pick_kernel
+from app.planning.kernels import (
+    check_rollouts_kernel,
+    follow_yaw_kernel,
+    rollout_kernel,
+    rollout_verdicts_kernel,
+    seen_add_kernel,
+    trail_pick_kernel,
+)
 from app.planning.lqr import LawMode, design
 from app.planning.patches import RolloutEngine, follow_yaw
 
@@ -96,6 +104,27 @@ def test_rollout_verdicts_need_a_checked_free_sample_after_a_blind_run_beside_th
         (cell_keys_kernel, (np.zeros((2, 3), np.float32), 0.25)),
         (reach_tables_kernel, (np.zeros((4, 4)), np.zeros(4), np.zeros(4), 0.0, 0.0, 1.0, 2, 2, 2, 3)),
         (nearest_within_kernel, (np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2), 0.3, 0.25)),
+        (memory_add_kernel, (np.zeros((2, 3), np.float32), np.zeros((0, 3)), np.zeros(0), 0.0, 3.0, 0.1, 0.25)),
+        (seen_add_kernel, (np.zeros((2, 3)), np.zeros(2), 0.1, 1.5, 0.4, 31, 1 << 30)),
+        (
+            check_rollouts_kernel,
+            (
+                np.zeros((1, 3), np.float32),
+                np.array([1]),
+                np.zeros(46),
+                np.zeros((1, 1, 1, 1), np.float32),
+                np.zeros((1, 1, 1), np.float32),
+                np.zeros((1, 1), np.float32),
+                np.zeros(1),
+                np.zeros(1),
+                np.zeros(2, np.int64),
+                1,
+                np.zeros(20),
+                np.zeros((0, 3)),
+                np.zeros(0, np.int64),
+                np.zeros(0, np.int64),
+            ),
+        ),
         (
             rollout_verdicts_kernel,
             (np.zeros(3, np.int64), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(0), np.array([3]), np.zeros(5)),

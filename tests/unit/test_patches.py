@@ -697,3 +697,68 @@ def test_stop_reach_is_the_length_stop_along_flies() -> None:
     assert stop_fits(path, lim, 0, max_boost=1.0) is (stop_m <= rest_m)
     # from the last sample: nothing left to stop on
     assert stop_reach(path, lim, len(path) - 1) == (math.inf, 0.0)
+
+
+# --------------------------------------------------------------------------- the fused check
+
+
+def _composed(checker, frame, rollouts, memory, seen_map):
+    """The verdicts built from the public pieces one array operation at a time (the fused pass' definition)."""
+    from app.planning.kernels import rollout_verdicts_kernel
+
+    lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
+    p_all = np.concatenate([r.p_W for r in rollouts])
+    states = checker.check(frame, p_all)
+    near = checker.near_field_kind(frame, p_all)
+    r_mem = memory.radius_m if memory is not None else 0.0
+    d_mem = memory.distance(p_all, r_mem) if memory is not None else np.zeros(0)
+    if memory is not None and seen_map is not None and len(seen_map):
+        ask = near != 0
+        ask[np.cumsum(lengths) - lengths] = True
+        idx = np.flatnonzero(ask)
+        d_mem[idx] = np.minimum(d_mem[idx], seen_map.distance_xy(p_all[idx], r_mem))
+    R_WS = checker.prepare(frame).R_WS
+    off = (p_all - frame.p_WB_W) @ R_WS
+    off0 = (p_all - np.repeat(np.stack([r.p_W[0] for r in rollouts]), lengths, axis=0)) @ R_WS
+    sh = checker.shield
+    prm = np.array([0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m, r_mem])
+    return states, rollout_verdicts_kernel(states, near, off, off0, d_mem, lengths, prm)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_fused_check_gives_the_verdicts_of_its_pieces(seed) -> None:
+    from app.bench.planner import _scene, render_boxes
+    from app.planning.route import SeenMap
+
+    rng = np.random.default_rng(seed)
+    shield = ShieldConfig(cover_radius_m=0.2 if seed % 2 else 0.0)
+    checker = CollisionChecker(CAMERA, shield)
+    p_W = np.array([0.0, 0.0, 1.5]) + rng.normal(0.0, 0.3, 3)
+    yaw = rng.uniform(-0.3, 0.3)
+    c, s = math.cos(yaw), math.sin(yaw)
+    R_WB = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    depth = render_boxes(CAMERA, p_W, _scene(seed, seed % 3 == 0))
+    frame = DepthFrame(depth, 1.0, R_WB, p_W, CAMERA)
+    rollouts = []
+    for _ in range(int(rng.integers(1, 6))):
+        p0 = p_W + [rng.uniform(0.0, 1.5), rng.normal(0.0, 0.15), rng.normal(0.0, 0.1)]
+        v0 = [rng.uniform(0.0, 1.5), rng.normal(0.0, 0.5), 0.0]
+        ref = p0 + [rng.uniform(-1.0, 10.0), rng.normal(0.0, 2.0), rng.normal(0.0, 0.3)]
+        rollouts.append(ENGINE.rollout(list(LawMode)[int(rng.integers(0, 2))], 0.0, p0, v0, ref))
+    earlier = DepthFrame(render_boxes(CAMERA, p_W - [0.8, 0.0, 0.0], _scene(seed + 1, True)), 0.5, np.eye(3), p_W - [0.8, 0.0, 0.0], CAMERA)
+    memory = PointMemory().add(earlier).add(frame)
+    seen_map = SeenMap(0.1, float(p_W[2]), 0.4).add(np.concatenate([memory.points_W, rng.normal(p_W, 1.0, (50, 3))]))
+    for mem, smap in ((None, None), (PointMemory(), None), (memory, None), (memory, seen_map), (PointMemory(), seen_map), (None, seen_map)):
+        states, verdicts = _composed(checker, frame, rollouts, mem, smap)
+        got = check_rollouts(checker, frame, rollouts, mem, smap)
+        np.testing.assert_array_equal(np.concatenate([g.states for g in got]), states)
+        assert [[int(g.state), -1 if g.index is None else g.index, g.blind, int(g.remembered)] for g in got] == verdicts.tolist()
+
+
+def test_the_fused_check_refuses_points_that_are_not_finite() -> None:
+    from app.errors import PerceptionError
+
+    r = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), (20, 0, 1.5))
+    r.p_W[5, 1] = np.nan
+    with pytest.raises(PerceptionError, match="NaN or inf"):
+        check_rollouts(CHECKER, _wall_frame(5.0), [r])

@@ -123,3 +123,43 @@ def test_distance_refuses_a_bound_that_is_not_positive() -> None:
     mem = PointMemory().add(_wall(2.0))
     with pytest.raises(PerceptionError, match="upper_m"):
         mem.distance(np.zeros((1, 3)), 0.0)
+
+
+def _added_by_unique(mem: PointMemory, new: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """What adding ``new`` at ``t`` keeps, by its definition: the first of each voxel of [new, young kept]."""
+    young = mem.stamps_s >= t - mem.keep_s
+    pts = np.concatenate([new, mem.points_W[young]])
+    stamps = np.concatenate([np.full(len(new), t), mem.stamps_s[young]])
+    k = np.floor(pts / mem.voxel_m).astype(np.int64) + (1 << 20)
+    _, first = np.unique((k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2], return_index=True)
+    return pts[first], stamps[first]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_adding_keeps_the_newest_point_of_each_voxel_in_voxel_order(seed) -> None:
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(seed)
+    # a memory built point by point is in voxel order; one given its points is not
+    mem = PointMemory() if seed % 2 else PointMemory(points_W=rng.uniform(-2.0, 2.0, (300, 3)), stamps_s=rng.uniform(0.0, 1.0, 300))
+    for step in range(8):
+        t = 0.4 * step
+        new = rng.uniform(-2.0, 2.0, (int(rng.integers(0, 400)), 3))
+        new[: len(new) // 3] = np.round(new[: len(new) // 3], 1) + 0.05  # points sharing voxels
+        want_pts, want_stamps = _added_by_unique(mem, new, t)
+        mem = mem.add_returns(new, t)
+        np.testing.assert_array_equal(mem.points_W, want_pts)
+        np.testing.assert_array_equal(mem.stamps_s, want_stamps)
+        # the search grid built with it answers as a k-d tree does
+        q = rng.uniform(-2.2, 2.2, (200, 3))
+        expected = cKDTree(want_pts).query(q, k=1, distance_upper_bound=mem.radius_m)[0] if len(want_pts) else np.full(200, np.inf)
+        np.testing.assert_array_equal(mem.distance(q, mem.radius_m), expected)
+
+
+def test_a_return_too_far_from_the_origin_to_index_is_refused() -> None:
+    with pytest.raises(PerceptionError, match="too far"):
+        PointMemory().add_returns(np.array([[0.0, 0.0, 0.0], [2.0e5, 0.0, 0.0]]), 0.0)
+    with pytest.raises(PerceptionError, match="too far"):
+        PointMemory().add_returns(np.array([[np.nan, 0.0, 0.0]]), 0.0)
+    with pytest.raises(PerceptionError, match="shape"):
+        PointMemory().add_returns(np.zeros(3), 0.0)

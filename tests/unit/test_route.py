@@ -124,3 +124,26 @@ def test_the_aim_climbs_toward_the_goal_altitude_no_steeper_than_allowed(z0: flo
         assert abs(r.aim_W[2] - Z) < abs(z0 - Z)
     else:
         assert r.aim_W[2] == pytest.approx(Z)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_adding_gives_the_sorted_union_of_the_cells(seed) -> None:
+    rng = np.random.default_rng(seed)
+    cell = CFG.cell_m
+    # a map added to is sorted; one given its keys may not be
+    keys = np.array([], dtype=np.int64) if seed % 2 else rng.integers((1 << 30) * ((1 << 31) + 1), (1 << 30) * ((1 << 31) + 1) + 1000, 40)
+    m = SeenMap(cell, Z, CFG.band_m, keys)
+    for _ in range(6):
+        p = np.concatenate([rng.uniform([-3, -3, Z - 1.0], [3, 3, Z + 1.0], (int(rng.integers(0, 300)), 3)), np.full((2, 3), [1.0, 1.0, Z])])
+        inside = p[np.abs(p[:, 2] - Z) <= CFG.band_m]
+        k = np.floor(inside[:, :2] / cell).astype(np.int64) + (1 << 30)
+        want = np.union1d(m.keys, (k[:, 0] << 31) | k[:, 1])
+        m = m.add(p)
+        np.testing.assert_array_equal(m.keys, want)
+
+
+def test_a_return_too_far_from_the_origin_to_map_is_refused() -> None:
+    with pytest.raises(PlanningError, match="too far"):
+        SeenMap(0.1, Z, 0.4).add(np.array([[1.0e9, 0.0, Z]]))
+    with pytest.raises(PlanningError, match="too far"):
+        SeenMap(0.1, Z, 0.4).add(np.array([[np.nan, 0.0, Z]]))
