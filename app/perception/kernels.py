@@ -535,15 +535,16 @@ def _first_of_each_key(keys, order):  # type: ignore[no-untyped-def]
 
 @numba.njit(
     types.Tuple((float64[:, ::1], float64[::1], float64[:, ::1], int64[::1], numba.boolean))(
-        _in(float64, 2), _in(float64, 2), _in(float64, 1), float64, float64, float64, float64
+        _in(float64, 2), _in(float64, 1), float64, _in(float64, 2), _in(float64, 1), float64, float64, float64, float64
     ),
     cache=True,
     nogil=True,
 )
-def memory_add_kernel(new, old_pts, old_stamps, t, keep_s, voxel, cell):  # type: ignore[no-untyped-def]
+def memory_add_kernel(returns, depth, max_depth, old_pts, old_stamps, t, keep_s, voxel, cell):  # type: ignore[no-untyped-def]
     """(points, stamps, grid points, grid keys, ok) of :meth:`app.perception.memory.PointMemory.add_returns`.
 
-    The returns ``new`` (N, 3) seen at ``t`` and the kept points younger than
+    The returns (N, 3) seen at ``t`` whose optical ``depth`` (N,) is at most
+    ``max_depth`` (all of them when ``depth`` is empty), and the kept points younger than
     ``keep_s``, one a ``voxel`` cube: the first of each cube with the new ones first,
     in the order of the cubes' packed keys (what ``np.unique(key,
     return_index=True)`` picks). While the kept points are in that order (as this
@@ -552,8 +553,17 @@ def memory_add_kernel(new, old_pts, old_stamps, t, keep_s, voxel, cell):  # type
     the points sorted by cube key (any order within a cube: the search takes the
     minimum). ``ok`` is False when a point lies too far from the origin to index.
     """
+    n_new = 0
+    for i in range(returns.shape[0]):
+        if depth.shape[0] == 0 or depth[i] <= max_depth:
+            n_new += 1
+    new = np.empty((n_new, 3))
+    j = 0
+    for i in range(returns.shape[0]):
+        if depth.shape[0] == 0 or depth[i] <= max_depth:
+            new[j, 0], new[j, 1], new[j, 2] = returns[i, 0], returns[i, 1], returns[i, 2]
+            j += 1
     lim = t - keep_s
-    n_new = new.shape[0]
     n_young = 0
     for i in range(old_stamps.shape[0]):
         if old_stamps[i] >= lim:

@@ -32,6 +32,9 @@ __all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
 # a search grid's cubes are larger than its bound by far more than rounding
 _GRID_GROWTH = 1.0 + 1e-6
+# no depths given: every return is added
+_ALL = np.empty(0)
+_ALL.flags.writeable = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -75,11 +78,15 @@ class PointMemory:
         """This memory with ``frame``'s valid returns added and stale ones dropped."""
         return self.add_returns(frame_returns(frame, self.columns, self.max_range_m)[0], frame.stamp_s)
 
-    def add_returns(self, new: NDArray[np.float64], stamp_s: float) -> "PointMemory":
+    def add_returns(
+        self, new: NDArray[np.float64], stamp_s: float, depth_m: NDArray[np.float64] | None = None
+    ) -> "PointMemory":
         """This memory with the returns ``new`` (N, 3, F_W, metres) of a frame at ``stamp_s`` added.
 
-        ``new`` is what :func:`frame_returns` gives for this memory's ``columns`` and
-        ``max_range_m``; returns older than ``keep_s`` before ``stamp_s`` are dropped.
+        ``new`` is what :func:`frame_returns` gives for this memory's ``columns``;
+        with their optical depths ``depth_m`` (N,), metres, only those at most
+        ``max_range_m`` are added (without, all of them). Returns older than
+        ``keep_s`` before ``stamp_s`` are dropped.
         """
         t = float(stamp_s)
         if not math.isfinite(t):
@@ -87,11 +94,14 @@ class PointMemory:
         pts = np.asarray(new, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise PerceptionError(f"returns must be an (N, 3) array, got shape {pts.shape}")
+        depth = _ALL if depth_m is None else np.asarray(depth_m, dtype=np.float64)
+        if depth_m is not None and depth.shape != (pts.shape[0],):
+            raise PerceptionError(f"depth_m must hold one depth per return ({pts.shape[0]}), got shape {depth.shape}")
         # the first of each voxel, the new frame's points first, so the newest stays;
         # and the search grid of the radius (:meth:`grid`), built in the same pass
         cell = self.radius_m * _GRID_GROWTH
         kept, stamps, grid_pts, grid_keys, ok = memory_add_kernel(
-            pts, self.points_W, self.stamps_s, t, self.keep_s, self.voxel_m, cell
+            pts, depth, self.max_range_m, self.points_W, self.stamps_s, t, self.keep_s, self.voxel_m, cell
         )
         if not ok:
             raise PerceptionError("point memory: a return lies too far from the origin to index")

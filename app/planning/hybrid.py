@@ -905,11 +905,11 @@ class HybridPlanner:
         pts, depth = frame_returns(frame, mcfg.columns, reach)
         if mcfg.enabled:
             seen = state.seen or PointMemory(mcfg.keep_s, mcfg.voxel_m, mcfg.columns, mcfg.max_range_m, mcfg.radius_m)
-            state = _evolve(state, seen=seen.add_returns(pts[depth <= mcfg.max_range_m], frame.stamp_s))
+            state = _evolve(state, seen=seen.add_returns(pts, frame.stamp_s, depth))
         if not rcfg.enabled:
             return state, None
         smap = state.seen_map or SeenMap(rcfg.cell_m, float(state.goal.z_m), rcfg.band_m)
-        state = _evolve(state, seen_map=smap.add(pts[depth <= rcfg.max_range_m]))
+        state = _evolve(state, seen_map=smap.add(pts, depth, rcfg.max_range_m))
         if state.route_until_m is None:
             return state, None
         if dist_m <= state.route_until_m:

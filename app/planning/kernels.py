@@ -455,15 +455,16 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, lo
     ``p`` (M, 3): the rollouts' samples, consecutive, ``lengths`` of them each. The
     states are :func:`app.perception.kernels.check_kernel`'s (``prm`` to
     ``block_px`` its arguments); for each sample, in the same loop, the near field's
-    kind (:meth:`app.perception.collision.CollisionChecker.near_field_kind`), its
-    offsets in the shield frame from the capture point and from its rollout's
-    start, and, with a memory (``fprm``, offsets ``F_*``), its distance to the nearest
-    remembered return (``mem_pts`` sorted by their cube ``mem_keys``,
+    kind (:meth:`app.perception.collision.CollisionChecker.near_field_kind`) and its
+    offsets in the shield frame from the capture point and from its rollout's start
+    (the matrix products summed in index order, where numpy's BLAS may round the
+    last bit otherwise). The verdicts are :func:`rollout_verdicts_kernel`'s: with a
+    memory (``fprm``, offsets ``F_*``) each rollout's samples are searched for the
+    nearest remembered return (``mem_pts`` sorted by their cube ``mem_keys``,
     :meth:`app.perception.memory.PointMemory.grid`), lowered to the seen map's
-    (``seen_keys``, :meth:`app.planning.route.SeenMap.distance_xy`) in the near field
-    and at each start. The verdicts are :func:`rollout_verdicts_kernel`'s. Each
-    float is computed by the operations of the numpy code this replaces, in its
-    order.
+    (``seen_keys``, :meth:`app.planning.route.SeenMap.distance_xy`) in the near
+    field and at the start, only up to the sample at which the image decides: a
+    remembered return beyond it cannot change the verdict.
     """
     m_all = p.shape[0]
     states = np.empty(m_all, dtype=np.int8)
@@ -505,38 +506,53 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, lo
             off0[a, 2] = e0 * R[6] + e1 * R[7] + e2 * R[8]
         start += lengths[m]
     r_mem = fprm[F_R_MEM]
-    if fprm[F_USE_MEM] > 0.0:
-        d_mem = np.empty(m_all)
-        cell, r2 = fprm[F_MEM_CELL], r_mem * r_mem
-        for a in range(m_all):
-            best = nearest_d2(p[a, 0], p[a, 1], p[a, 2], mem_pts, mem_keys, cell)
-            d_mem[a] = math.sqrt(best) if best < r2 else math.inf
-        if fprm[F_USE_SEEN] > 0.0:
-            cell, z_m, band = fprm[F_SEEN], fprm[F_SEEN + 1], fprm[F_SEEN + 2]
-            bits, offset = int64(fprm[F_SEEN + 3]), int64(fprm[F_SEEN + 4])
-            start = 0
-            for m in range(lengths.shape[0]):
-                for a in range(start, start + lengths[m]):
-                    if near[a] != 0 or a == start:
-                        d = seen_distance_one(p[a, 0], p[a, 1], p[a, 2], seen_keys, cell, z_m, band, r_mem, bits, offset)
-                        if d < d_mem[a]:
-                            d_mem[a] = d
-                start += lengths[m]
-    else:
-        d_mem = np.empty(0)
     vprm = np.empty(4)
     vprm[0], vprm[1], vprm[2], vprm[3] = fprm[F_HALF_PSI], fprm[F_HALF_PSI + 1], fprm[F_HALF_PSI + 2], r_mem
-    return states, rollout_verdicts(states, near, off, off0, d_mem, lengths, vprm)
+    # the image's verdicts first; a remembered return decides only before the image
+    # does, so the memory is searched up to there (the rule of rollout_verdicts)
+    out = rollout_verdicts(states, near, off, off0, np.empty(0), lengths, vprm)
+    if fprm[F_USE_MEM] <= 0.0:
+        return states, out
+    cell, r2 = fprm[F_MEM_CELL], r_mem * r_mem
+    use_seen = fprm[F_USE_SEEN] > 0.0
+    s_cell, z_m, band = fprm[F_SEEN], fprm[F_SEEN + 1], fprm[F_SEEN + 2]
+    bits, offset = int64(fprm[F_SEEN + 3]), int64(fprm[F_SEEN + 4])
+    start = 0
+    for m in range(lengths.shape[0]):
+        n = lengths[m]
+        i = n if out[m, 1] < 0 else out[m, 1]
+        lim = 0.0
+        for k in range(i):
+            a = start + k
+            best = nearest_d2(p[a, 0], p[a, 1], p[a, 2], mem_pts, mem_keys, cell)
+            d = math.sqrt(best) if best < r2 else math.inf
+            if use_seen and (near[a] != 0 or k == 0):
+                # the near field (and the start, the rule's reference) against
+                # everything seen near the cruise altitude since take-off
+                ds = seen_distance_one(p[a, 0], p[a, 1], p[a, 2], seen_keys, s_cell, z_m, band, r_mem, bits, offset)
+                if ds < d:
+                    d = ds
+            if k == 0:
+                lim = min(r_mem, d)
+            elif d < lim:
+                out[m, 0], out[m, 1], out[m, 3] = 1, k, 1
+                break
+        start += n
+    return states, out
 
 
 @numba.njit(
-    types.Tuple((int64[::1], numba.boolean))(_in_mat, types.Array(int64, 1, "A", readonly=True), float64, float64, float64, int64, int64),
+    types.Tuple((int64[::1], numba.boolean))(
+        _in_mat, _in_vec, float64, types.Array(int64, 1, "A", readonly=True), float64, float64, float64, int64, int64
+    ),
     cache=True,
     nogil=True,
 )
-def seen_add_kernel(p, keys, cell, z_m, band, bits, offset):  # type: ignore[no-untyped-def]
+def seen_add_kernel(p, depth, max_depth, keys, cell, z_m, band, bits, offset):  # type: ignore[no-untyped-def]
     """(keys, ok): the sorted distinct cell keys of ``keys`` and of the points ``p`` (N, 3) within ``band`` of ``z_m``.
 
+    Only points whose optical ``depth`` (N,) is at most ``max_depth`` count (all of
+    them when ``depth`` is empty).
     What :meth:`app.planning.route.SeenMap.add` keeps (``np.union1d`` of the two).
     While ``keys`` are sorted and distinct (as this leaves them), only the new keys
     are sorted, and the two merged. ``ok`` is False when a point lies too far from
@@ -547,7 +563,7 @@ def seen_add_kernel(p, keys, cell, z_m, band, bits, offset):  # type: ignore[no-
     m = 0
     lim = float(1 << bits)
     for i in range(n):
-        if not (abs(p[i, 2] - z_m) <= band):
+        if not (abs(p[i, 2] - z_m) <= band) or (depth.shape[0] > 0 and not depth[i] <= max_depth):
             continue
         fx = math.floor(p[i, 0] / cell) + offset
         fy = math.floor(p[i, 1] / cell) + offset

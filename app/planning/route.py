@@ -43,6 +43,9 @@ __all__ = ["Route", "SeenMap", "climb_limited", "find_route"]
 # cell keys packed into one int64: 31 bits a component (+-1e9 cells)
 _BITS = 31
 _OFFSET = 1 << (_BITS - 1)
+# no depths given: every return is mapped
+_ALL = np.empty(0)
+_ALL.flags.writeable = False
 # at most this many cells in the route's grid (a 60 m x 60 m box at 0.1 m)
 _MAX_CELLS = 360_000
 
@@ -81,10 +84,19 @@ class SeenMap:
     def __len__(self) -> int:
         return int(self.keys.shape[0])
 
-    def add(self, points_W: NDArray[np.float64]) -> "SeenMap":
-        """This map with the returns ``points_W`` (N, 3, metres in F_W) in the band added."""
+    def add(
+        self, points_W: NDArray[np.float64], depth_m: NDArray[np.float64] | None = None, max_depth_m: float = math.inf
+    ) -> "SeenMap":
+        """This map with the returns ``points_W`` (N, 3, metres in F_W) in the band added.
+
+        With their optical depths ``depth_m`` (N,), metres, only those at most
+        ``max_depth_m`` are (without, all of them).
+        """
         p = np.asarray(points_W, dtype=float).reshape(-1, 3)
-        merged, ok = seen_add_kernel(p, self.keys, self.cell_m, self.z_m, self.band_m, _BITS, _OFFSET)
+        depth = _ALL if depth_m is None else np.asarray(depth_m, dtype=float)
+        if depth_m is not None and depth.shape != (p.shape[0],):
+            raise PlanningError(f"depth_m must hold one depth per return ({p.shape[0]}), got shape {depth.shape}")
+        merged, ok = seen_add_kernel(p, depth, float(max_depth_m), self.keys, self.cell_m, self.z_m, self.band_m, _BITS, _OFFSET)
         if not ok:
             raise PlanningError("seen map: a return lies too far from the origin to index")
         if merged.shape[0] == self.keys.shape[0]:

@@ -163,3 +163,16 @@ def test_a_return_too_far_from_the_origin_to_index_is_refused() -> None:
         PointMemory().add_returns(np.array([[np.nan, 0.0, 0.0]]), 0.0)
     with pytest.raises(PerceptionError, match="shape"):
         PointMemory().add_returns(np.zeros(3), 0.0)
+
+
+def test_with_their_depths_only_returns_within_range_are_added() -> None:
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-4.0, 4.0, (500, 3))
+    depth = rng.uniform(0.2, 6.0, 500)
+    mem = PointMemory(max_range_m=3.0).add_returns(rng.uniform(-4.0, 4.0, (200, 3)), 0.0)
+    a = mem.add_returns(pts, 0.5, depth)
+    b = mem.add_returns(pts[depth <= 3.0], 0.5)
+    np.testing.assert_array_equal(a.points_W, b.points_W)
+    np.testing.assert_array_equal(a.stamps_s, b.stamps_s)
+    with pytest.raises(PerceptionError, match="one depth per return"):
+        mem.add_returns(pts, 0.5, depth[:-1])

@@ -147,3 +147,13 @@ def test_a_return_too_far_from_the_origin_to_map_is_refused() -> None:
         SeenMap(0.1, Z, 0.4).add(np.array([[1.0e9, 0.0, Z]]))
     with pytest.raises(PlanningError, match="too far"):
         SeenMap(0.1, Z, 0.4).add(np.array([[np.nan, 0.0, Z]]))
+
+
+def test_with_their_depths_only_returns_within_range_are_mapped() -> None:
+    rng = np.random.default_rng(4)
+    p = rng.uniform([-3, -3, Z - 0.5], [3, 3, Z + 0.5], (400, 3))
+    depth = rng.uniform(0.2, 8.0, 400)
+    m = SeenMap(CFG.cell_m, Z, CFG.band_m)
+    np.testing.assert_array_equal(m.add(p, depth, 4.0).keys, m.add(p[depth <= 4.0]).keys)
+    with pytest.raises(PlanningError, match="one depth per return"):
+        m.add(p, depth[:3], 4.0)
