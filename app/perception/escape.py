@@ -42,9 +42,9 @@ from app.config import EscapeConfig
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
-from app.perception.kernels import margin_kernel
+from app.perception.kernels import escape_pick_kernel, margin_kernel
 
-__all__ = ["EscapeDirection", "EscapeLayout", "EscapeResult", "escape_candidates", "free_with_margin", "rank_candidates", "find_escape"]
+__all__ = ["EscapeDirection", "EscapeLayout", "EscapeResult", "escape_candidates", "free_with_margin", "pick_free", "rank_candidates", "find_escape"]
 
 
 class EscapeDirection(enum.IntEnum):
@@ -80,7 +80,8 @@ class EscapeResult:
     distance_m : float
         Its distance in the search plane from the collision point, a multiple of d_l.
     checked : int
-        Candidates checked to find it.
+        Candidates whose shields were checked to find it (the search checks them
+        in the order of the ranking, and stops once it has what it needs).
     """
 
     point_W: NDArray[np.float64]
@@ -260,12 +261,59 @@ def find_escape(
         cannot vouch for them).
     """
     pts, dirs, dist = escape_candidates(q_collision_W, cfg)
-    states = checker.check(frame, pts)
     order = rank_candidates(pts, dist, cfg, goal_yz_m, memory_W)
-    free = order[free_with_margin(states, cfg)[order]]
+    free, checked = pick_free(checker, frame, pts, order, cfg, 1)
     if free.size == 0:
         return None
     k = int(free[0])
-    return EscapeResult(
-        point_W=pts[k].copy(), direction=EscapeDirection(int(dirs[k])), distance_m=float(dist[k]), checked=int(pts.shape[0])
+    return EscapeResult(point_W=pts[k].copy(), direction=EscapeDirection(int(dirs[k])), distance_m=float(dist[k]), checked=checked)
+
+
+def pick_free(
+    checker: CollisionChecker,
+    frame: DepthFrame,
+    points_W: NDArray[np.float64],
+    order: NDArray[np.int64],
+    cfg: EscapeConfig,
+    count: int,
+) -> tuple[NDArray[np.int64], int]:
+    """The first ``count`` candidates in ``order`` that are FREE with their margins, and how many were checked.
+
+    What ``order[free_with_margin(checker.check(frame, points_W), cfg)[order]][:count]``
+    gives, but a candidate's shield is checked only when the walk along the ranking
+    reaches it or a candidate whose margin holds it
+    (:func:`app.perception.kernels.escape_pick_kernel`).
+
+    Parameters
+    ----------
+    checker : CollisionChecker
+    frame : DepthFrame
+    points_W : (P * K * D, 3) float
+        The candidates of :func:`escape_candidates`, metres in F_W.
+    order : (P * K * D,) int
+        Their ranking (:func:`rank_candidates`).
+    cfg : EscapeConfig
+        The layout and the margins.
+    count : int
+        How many to pick (>= 1).
+
+    Returns
+    -------
+    (M,) int ndarray, int
+        Candidate indices, best first (M <= ``count``; none when none is FREE with
+        its margin), and the candidates whose shields were checked.
+    """
+    n_steps = int(np.floor(cfg.reach_m / cfg.step_m + 1e-9))
+    n = cfg.planes * n_steps * cfg.directions
+    pts = np.asarray(points_W, dtype=float)
+    rank = np.asarray(order, dtype=np.int64)
+    if pts.shape != (n, 3) or not np.isfinite(pts).all():
+        raise PerceptionError(f"points_W must be the {n} finite candidates of the layout, got shape {pts.shape}")
+    if count < 1:
+        raise PerceptionError(f"count must be >= 1, got {count}")
+    picks, checked = escape_pick_kernel(
+        pts, rank.reshape(-1), int(count), cfg.planes, n_steps, cfg.directions, cfg.margin_steps, cfg.margin_planes, *checker.kernel_inputs(frame)
     )
+    if checked < 0:
+        raise PerceptionError(f"order must be a permutation of the {n} candidates")
+    return picks, int(checked)

@@ -55,6 +55,8 @@ __all__ = [
     "cell_keys_kernel",
     "nearest_within_kernel",
     "check_into",
+    "check_rows",
+    "escape_pick_kernel",
     "memory_add_kernel",
     "margin_kernel",
     "nearest_d2",
@@ -120,10 +122,11 @@ def cover_extent(h, l, psi_x, psi, r):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
-    """:func:`check_kernel` into ``out`` (N,) int8: for the fused loops that call it."""
-    n = q_W.shape[0]
-    out[:] = _OUT_OF_VIEW
+def check_rows(q_W, rows, prm, table, row_table, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
+    """:func:`check_kernel` of the rows ``rows`` of ``q_W`` into the same rows of ``out`` (N,) int8.
+
+    For the compiled loops that check points in passes of their own.
+    """
     H, W = depth.shape
     fx, fy, cx, cy = prm[P_CAM], prm[P_CAM + 1], prm[P_CAM + 2], prm[P_CAM + 3]
     min_r, max_r = prm[P_CAM + 4], prm[P_CAM + 5]
@@ -150,7 +153,9 @@ def check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
     eu = np.empty(4)
     ev = np.empty(4)
     qs = np.empty(3)
-    for m in range(n):
+    for ii in range(rows.shape[0]):
+        m = rows[ii]
+        out[m] = _OUT_OF_VIEW
         # into the shield frame
         for r in range(3):
             qs[r] = (
@@ -272,6 +277,12 @@ def check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
                 if res == _COLLISION:
                     break
         out[m] = res
+
+
+@numba.njit(cache=True, nogil=True)
+def check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
+    """:func:`check_kernel` into ``out`` (N,) int8: for the fused loops that call it."""
+    check_rows(q_W, np.arange(q_W.shape[0]), prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
 
 
 @numba.njit(
@@ -658,3 +669,105 @@ def margin_kernel(states, planes, steps, dirs, margin_steps, margin_planes):  # 
                             break
                 out[(p * steps + k) * dirs + d] = ok
     return out
+
+
+@numba.njit(
+    types.Tuple((int64[::1], int64))(
+        _in(float64, 2),
+        _in(int64, 1),
+        int64,
+        int64,
+        int64,
+        int64,
+        int64,
+        int64,
+        _in(float64, 1),
+        _in(float32, 4),
+        _in(float32, 3),
+        _in(float32, 2),
+        _in(float64, 1),
+        _in(float64, 1),
+        _in(int64, 1),
+        int64,
+    ),
+    cache=True,
+    nogil=True,
+    error_model="numpy",
+)
+def escape_pick_kernel(
+    pts, order, k_max, planes, steps, dirs, margin_steps, margin_planes, prm, table, row_table, depth, x_r, y_r, log2, block_px
+):  # type: ignore[no-untyped-def]
+    """(the first ``k_max`` candidates in ``order`` FREE with their margins, candidates checked).
+
+    ``pts`` (P * K * D, 3): an escape search's candidates in layout order
+    (:func:`app.perception.escape.escape_candidates`), ``order`` their ranking
+    (:func:`~app.perception.escape.rank_candidates`); a candidate's margin is as
+    :func:`margin_kernel` has it. What ``order[margin_kernel(check_kernel(pts))[order]][:k_max]``
+    gives, but a candidate is checked only when the walk along ``order`` needs it: a
+    blocks of 16 of the ranking at a time, until enough are found.
+    The rest of the arguments are :func:`check_kernel`'s. The count is -1 (and
+    nothing picked) when ``order`` is not a permutation of the candidates.
+    """
+    n = pts.shape[0]
+    seen = np.zeros(n, dtype=np.bool_)
+    if order.shape[0] != n:
+        return np.empty(0, dtype=np.int64), -1
+    for a in range(n):
+        c = order[a]
+        if c < 0 or c >= n or seen[c]:
+            return np.empty(0, dtype=np.int64), -1  # not a ranking of the candidates
+        seen[c] = True
+    states = np.full(n, -1, dtype=np.int8)
+    picks = np.empty(k_max, dtype=np.int64)
+    found = 0
+    checked = 0
+    need = np.empty(n, dtype=np.int64)
+    block = 16  # candidates of the ranking whose cells are checked in one pass
+    start = 0
+    while start < n and found < k_max:
+        stop = min(start + block, n)
+        m = 0
+        for a in range(start, stop):
+            c = order[a]
+            p, rest = c // (steps * dirs), c % (steps * dirs)
+            k, d = rest // dirs, rest % dirs
+            if p >= planes - margin_planes or k >= steps - margin_steps:
+                continue  # its margin lies outside the layout: never usable
+            for j in range(margin_steps + 1):
+                cell = (p * steps + k + j) * dirs + d
+                if states[cell] < 0:
+                    states[cell] = 3  # queued
+                    need[m] = cell
+                    m += 1
+            for j in range(1, margin_planes + 1):
+                cell = ((p + j) * steps + k) * dirs + d
+                if states[cell] < 0:
+                    states[cell] = 3
+                    need[m] = cell
+                    m += 1
+        if m:
+            check_rows(pts, need[:m], prm, table, row_table, depth, x_r, y_r, log2, block_px, states)
+            checked += m
+        for a in range(start, stop):
+            c = order[a]
+            p, rest = c // (steps * dirs), c % (steps * dirs)
+            k, d = rest // dirs, rest % dirs
+            if p >= planes - margin_planes or k >= steps - margin_steps:
+                continue
+            ok = True
+            for j in range(margin_steps + 1):
+                if states[(p * steps + k + j) * dirs + d] != 0:
+                    ok = False
+                    break
+            if ok:
+                for j in range(1, margin_planes + 1):
+                    if states[((p + j) * steps + k) * dirs + d] != 0:
+                        ok = False
+                        break
+            if ok:
+                picks[found] = c
+                found += 1
+                if found == k_max:
+                    break
+        start = stop
+    return picks[:found].copy(), checked

@@ -116,7 +116,7 @@ from app.errors import PlanningError
 from app.frames import rot_z
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
-from app.perception.escape import EscapeDirection, EscapeLayout, EscapeResult, free_with_margin, rank_candidates
+from app.perception.escape import EscapeDirection, EscapeLayout, EscapeResult, pick_free, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
 from app.planning.kernels import trail_pick_kernel
 from app.planning.lqr import LawMode, design
@@ -1013,10 +1013,12 @@ class HybridPlanner:
     ) -> tuple[EscapeResult, Rollout | None, NDArray[np.float64]] | None:
         """The escape point (section 3.3), its rollout when one is admissible, and the ESCAPE law's reference.
 
-        The candidates of the search are checked in one batch and ranked
+        The candidates of the search are ranked
         (:func:`~app.perception.escape.rank_candidates`: closest first in the thesis
-        preset; toward the goal line and away from remembered dead ends otherwise);
-        the first FREE one is the thesis's escape point. The path to it matters too:
+        preset; toward the goal line and away from remembered dead ends otherwise)
+        and checked in that order until enough are found
+        (:func:`~app.perception.escape.pick_free`); the first FREE one is the
+        thesis's escape point. The path to it matters too:
         the ESCAPE law flies straight at it and may clip the obstacle's corner, so the
         first ``escape.max_rollouts`` FREE candidates are rolled out (the best one
         alone first, the others in one batch check only when it fails) and the first
@@ -1029,11 +1031,10 @@ class HybridPlanner:
         """
         ecfg = self.cfg.escape
         pts, dirs, dist = self._escape_layout.candidates(q_collision_W)
-        states = self.checker.check(frame, pts)
         memory_W = np.array([m[1] for m in state.memory]).reshape(-1, 3) if state.memory else None
         order = rank_candidates(pts, dist, ecfg, state.goal.p_W[1:], memory_W)
-        free = order[free_with_margin(states, ecfg)[order]]
-        if free.size == 0:
+        tries, checked = pick_free(self.checker, frame, pts, order, ecfg, ecfg.max_rollouts)
+        if tries.size == 0:
             return None
 
         def result(k: int) -> EscapeResult:
@@ -1041,10 +1042,9 @@ class HybridPlanner:
                 point_W=pts[k].copy(),
                 direction=EscapeDirection(int(dirs[k])),
                 distance_m=float(dist[k]),
-                checked=int(pts.shape[0]),
+                checked=checked,
             )
 
-        tries = free[: ecfg.max_rollouts]
         refs = {int(k): self._passing_reference(pts[k], p0_W) for k in tries}
         for batch in (tries[:1], tries[1:]):
             rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, refs[int(k)], a0_W=a0_W) for k in batch]
@@ -1052,7 +1052,7 @@ class HybridPlanner:
             for k, rollout, verdict in zip(batch, rollouts, verdicts):
                 if verdict.state is CollisionState.FREE:
                     return result(int(k)), rollout, refs[int(k)]
-        return result(int(free[0])), None, refs[int(free[0])]
+        return result(int(tries[0])), None, refs[int(tries[0])]
 
     def _stoppable(self, rollout: Rollout, keep: int) -> int:
         """``keep`` cut back to the last sample from which a stop ends on the rest of the rollout.

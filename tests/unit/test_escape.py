@@ -9,7 +9,7 @@ from depth_scenes import Box, Wall, make_frame, render_depth
 from app.config import EscapeConfig
 from app.errors import PerceptionError
 from app.perception import CollisionChecker, CollisionState, EscapeDirection, find_escape
-from app.perception.escape import escape_candidates, free_with_margin, rank_candidates
+from app.perception.escape import escape_candidates, free_with_margin, pick_free, rank_candidates
 from app.perception.reference import reference_check
 
 P0 = np.array([0.0, 0.0, 1.5])
@@ -48,7 +48,7 @@ def test_escape_goes_left_past_the_edge_of_a_wall_that_blocks_everything_else(sm
     assert res.point_W[1] - shield.psi_y_m >= 0.6 - 1e-9
     assert res.point_W[1] - cfg.step_m - shield.psi_y_m < 0.6
     assert res.distance_m == pytest.approx(res.point_W[1])
-    assert res.checked == 4 * 8
+    assert 1 <= res.checked <= 4 * 8  # in ranking order, until the first FREE one
 
 
 @pytest.mark.parametrize("directions", [4, 8])
@@ -155,3 +155,24 @@ def test_find_escape_goes_toward_the_goal_line_when_both_sides_are_free(small_ca
     assert toward.point_W[1] < 0.0  # right, toward the goal line y = -1
     ref = reference_check(frame, toward.point_W[None, :], shield)
     assert ref[0] == CollisionState.FREE
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_picking_in_ranking_order_gives_the_first_free_candidates_of_the_whole_check(small_camera, shield, seed) -> None:
+    rng = np.random.default_rng(seed)
+    objs = [Box((rng.uniform(2.5, 4.0), rng.uniform(-1.5, 1.5), rng.uniform(0.5, 2.5)), tuple(rng.uniform(0.2, 1.2, 3))) for _ in range(6)]
+    frame = make_frame(small_camera, render_depth(small_camera, np.eye(3), P0, objs + [Wall(9.0)]))
+    checker = CollisionChecker(small_camera, shield)
+    cfg = EscapeConfig(step_m=0.25, reach_m=2.0, planes=int(rng.integers(1, 4)), margin_steps=int(rng.integers(0, 3)), margin_planes=int(rng.integers(0, 2)))
+    q = np.array([rng.uniform(2.3, 3.0), rng.uniform(-0.5, 0.5), 1.5])
+    pts, _, dist = escape_candidates(q, cfg)
+    order = rank_candidates(pts, dist, cfg, np.array([0.0, 1.5]), rng.uniform([2, -1, 1], [4, 1, 2], (2, 3)))
+    whole = order[free_with_margin(checker.check(frame, pts), cfg)[order]]
+    for count in (1, 3, 6, len(pts)):
+        picks, checked = pick_free(checker, frame, pts, order, cfg, count)
+        np.testing.assert_array_equal(picks, whole[:count])
+        assert 1 <= checked <= len(pts)
+    with pytest.raises(PerceptionError, match="permutation"):
+        pick_free(checker, frame, pts, np.zeros_like(order), cfg, 1)
+    with pytest.raises(PerceptionError, match="count"):
+        pick_free(checker, frame, pts, order, cfg, 0)
