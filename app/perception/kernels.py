@@ -545,24 +545,39 @@ def _first_of_each_key(keys, order):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(
-    types.Tuple((float64[:, ::1], float64[::1], float64[:, ::1], int64[::1], numba.boolean))(
-        _in(float64, 2), _in(float64, 1), float64, _in(float64, 2), _in(float64, 1), float64, float64, float64, float64
+    types.Tuple((float64[:, ::1], float64[::1], int64[::1], int64[::1], int64[::1], float64[:, ::1], numba.boolean))(
+        _in(float64, 2),
+        _in(float64, 1),
+        float64,
+        _in(float64, 2),
+        _in(float64, 1),
+        _in(int64, 1),
+        _in(int64, 1),
+        _in(int64, 1),
+        float64,
+        float64,
+        float64,
+        float64,
     ),
     cache=True,
     nogil=True,
 )
-def memory_add_kernel(returns, depth, max_depth, old_pts, old_stamps, t, keep_s, voxel, cell):  # type: ignore[no-untyped-def]
-    """(points, stamps, grid points, grid keys, ok) of :meth:`app.perception.memory.PointMemory.add_returns`.
+def memory_add_kernel(returns, depth, max_depth, old_pts, old_stamps, old_keys, old_order, old_cubes, t, keep_s, voxel, cell):  # type: ignore[no-untyped-def]
+    """(points, stamps, voxel keys, grid order, grid keys, grid points, ok) of :meth:`app.perception.memory.PointMemory.add_returns`.
 
     The returns (N, 3) seen at ``t`` whose optical ``depth`` (N,) is at most
-    ``max_depth`` (all of them when ``depth`` is empty), and the kept points younger than
-    ``keep_s``, one a ``voxel`` cube: the first of each cube with the new ones first,
-    in the order of the cubes' packed keys (what ``np.unique(key,
-    return_index=True)`` picks). While the kept points are in that order (as this
-    leaves them), only the new ones are sorted, and the two merged. Then the search
-    grid for cubes of side ``cell`` (:meth:`~app.perception.memory.PointMemory.grid`):
-    the points sorted by cube key (any order within a cube: the search takes the
-    minimum). ``ok`` is False when a point lies too far from the origin to index.
+    ``max_depth`` (all of them when ``depth`` is empty), and the kept points younger
+    than ``keep_s``, one a ``voxel`` cube: the first of each cube with the new ones
+    first, in the order of the cubes' packed keys (what ``np.unique(key,
+    return_index=True)`` picks). ``old_keys`` are the kept points' voxel keys; while
+    they are in that order (as this leaves them), only the new points are sorted and
+    the two merged. Then the search grid for cubes of side ``cell``
+    (:meth:`~app.perception.memory.PointMemory.grid`): the indices of the points in
+    the order of their cube keys (any order within a cube: the search takes the
+    minimum), those keys, and the points in that order. The kept points' grid
+    (``old_order``, ``old_cubes``, for the same ``cell``) is filtered and merged with
+    the new points' sorted, so that no step sorts the whole memory. ``ok`` is False
+    when a point lies too far from the origin to index.
     """
     n_new = 0
     for i in range(returns.shape[0]):
@@ -574,71 +589,105 @@ def memory_add_kernel(returns, depth, max_depth, old_pts, old_stamps, t, keep_s,
         if depth.shape[0] == 0 or depth[i] <= max_depth:
             new[j, 0], new[j, 1], new[j, 2] = returns[i, 0], returns[i, 1], returns[i, 2]
             j += 1
+    k_new, ok = _voxel_keys(new, voxel)
+    if not ok:
+        e = np.empty(0, dtype=np.int64)
+        return np.empty((0, 3)), np.empty(0), e, e, e, np.empty((0, 3)), False
+    n_old = old_pts.shape[0]
     lim = t - keep_s
-    n_young = 0
-    for i in range(old_stamps.shape[0]):
-        if old_stamps[i] >= lim:
-            n_young += 1
-    young = np.empty((n_young, 3))
-    young_t = np.empty(n_young)
-    j = 0
-    for i in range(old_stamps.shape[0]):
-        if old_stamps[i] >= lim:
-            young[j, 0], young[j, 1], young[j, 2] = old_pts[i, 0], old_pts[i, 1], old_pts[i, 2]
-            young_t[j] = old_stamps[i]
-            j += 1
-    k_new, ok_new = _voxel_keys(new, voxel)
-    k_old, ok_old = _voxel_keys(young, voxel)
-    if not (ok_new and ok_old):
-        return np.empty((0, 3)), np.empty(0), np.empty((0, 3)), np.empty(0, dtype=np.int64), False
     sorted_old = True
-    for i in range(1, n_young):
-        if k_old[i] <= k_old[i - 1]:
+    for i in range(1, n_old):
+        if old_keys[i] <= old_keys[i - 1]:
             sorted_old = False
             break
-    n = n_new + n_young
-    # picks: indices into the concatenation [new, young], in key order
+    # the picks in voxel order: i >= 0 a new point, -1 - i a kept one
     if sorted_old:
         fn = _first_of_each_key(k_new, np.argsort(k_new))
-        pick = np.empty(fn.shape[0] + n_young, dtype=np.int64)
+        pick = np.empty(fn.shape[0] + n_old, dtype=np.int64)
         a, b, m = 0, 0, 0
-        while a < fn.shape[0] or b < n_young:
-            if b >= n_young or (a < fn.shape[0] and k_new[fn[a]] <= k_old[b]):
-                if b < n_young and k_new[fn[a]] == k_old[b]:
+        while b < n_old and not old_stamps[b] >= lim:
+            b += 1
+        while a < fn.shape[0] or b < n_old:
+            if b >= n_old or (a < fn.shape[0] and k_new[fn[a]] <= old_keys[b]):
+                if b < n_old and k_new[fn[a]] == old_keys[b]:
                     b += 1  # the newer sighting of that cube stays
                 pick[m] = fn[a]
                 a += 1
             else:
-                pick[m] = n_new + b
+                pick[m] = -1 - b
                 b += 1
             m += 1
+            while b < n_old and not old_stamps[b] >= lim:
+                b += 1
         pick = pick[:m]
     else:
-        keys = np.empty(n, dtype=np.int64)
+        n_young = 0
+        for i in range(n_old):
+            if old_stamps[i] >= lim:
+                n_young += 1
+        keys = np.empty(n_new + n_young, dtype=np.int64)
+        src = np.empty(n_new + n_young, dtype=np.int64)
         keys[:n_new] = k_new
-        keys[n_new:] = k_old
-        pick = _first_of_each_key(keys, np.argsort(keys))
+        for i in range(n_new):
+            src[i] = i
+        j = n_new
+        for i in range(n_old):
+            if old_stamps[i] >= lim:
+                keys[j] = old_keys[i]
+                src[j] = -1 - i
+                j += 1
+        first = _first_of_each_key(keys, np.argsort(keys))
+        pick = np.empty(first.shape[0], dtype=np.int64)
+        for i in range(first.shape[0]):
+            pick[i] = src[first[i]]
     m = pick.shape[0]
     pts = np.empty((m, 3))
     stamps = np.empty(m)
+    keys_out = np.empty(m, dtype=np.int64)
+    old_to_out = np.full(n_old, -1, dtype=np.int64)
+    n_fresh = 0
     for i in range(m):
         s = pick[i]
-        if s < n_new:
+        if s >= 0:
             pts[i, 0], pts[i, 1], pts[i, 2] = new[s, 0], new[s, 1], new[s, 2]
             stamps[i] = t
+            keys_out[i] = k_new[s]
+            n_fresh += 1
         else:
-            s -= n_new
-            pts[i, 0], pts[i, 1], pts[i, 2] = young[s, 0], young[s, 1], young[s, 2]
-            stamps[i] = young_t[s]
-    gk = _cube_keys(pts, cell)
-    order = np.argsort(gk)
+            s = -1 - s
+            pts[i, 0], pts[i, 1], pts[i, 2] = old_pts[s, 0], old_pts[s, 1], old_pts[s, 2]
+            stamps[i] = old_stamps[s]
+            keys_out[i] = old_keys[s]
+            old_to_out[s] = i
+    # the grid: the new points' cubes sorted, merged with the kept points' grid
+    fresh = np.empty(n_fresh, dtype=np.int64)
+    j = 0
+    for i in range(m):
+        if pick[i] >= 0:
+            fresh[j] = i
+            j += 1
+    fk = _cube_keys(pts[fresh], cell)
+    fo = np.argsort(fk)
+    order = np.empty(m, dtype=np.int64)
+    cubes = np.empty(m, dtype=np.int64)
+    a, b, k = 0, 0, 0
+    while b < old_order.shape[0] and old_to_out[old_order[b]] < 0:
+        b += 1
+    while a < n_fresh or b < old_order.shape[0]:
+        if b >= old_order.shape[0] or (a < n_fresh and fk[fo[a]] <= old_cubes[b]):
+            order[k], cubes[k] = fresh[fo[a]], fk[fo[a]]
+            a += 1
+        else:
+            order[k], cubes[k] = old_to_out[old_order[b]], old_cubes[b]
+            b += 1
+            while b < old_order.shape[0] and old_to_out[old_order[b]] < 0:
+                b += 1
+        k += 1
     gpts = np.empty((m, 3))
-    gkeys = np.empty(m, dtype=np.int64)
     for i in range(m):
         s = order[i]
         gpts[i, 0], gpts[i, 1], gpts[i, 2] = pts[s, 0], pts[s, 1], pts[s, 2]
-        gkeys[i] = gk[s]
-    return pts, stamps, gpts, gkeys, True
+    return pts, stamps, keys_out, order, cubes, gpts, True
 
 
 @numba.njit(

@@ -32,6 +32,9 @@ __all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
 # a search grid's cubes are larger than its bound by far more than rounding
 _GRID_GROWTH = 1.0 + 1e-6
+# voxel keys packed into one int64: 21 bits a component (+-1e6 voxels: +-100 km at 0.1 m)
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
 # no depths given: every return is added
 _ALL = np.empty(0)
 _ALL.flags.writeable = False
@@ -98,16 +101,35 @@ class PointMemory:
         if depth_m is not None and depth.shape != (pts.shape[0],):
             raise PerceptionError(f"depth_m must hold one depth per return ({pts.shape[0]}), got shape {depth.shape}")
         # the first of each voxel, the new frame's points first, so the newest stays;
-        # and the search grid of the radius (:meth:`grid`), built in the same pass
+        # and the search grid of the radius (:meth:`grid`), merged in the same pass
         cell = self.radius_m * _GRID_GROWTH
-        kept, stamps, grid_pts, grid_keys, ok = memory_add_kernel(
-            pts, depth, self.max_range_m, self.points_W, self.stamps_s, t, self.keep_s, self.voxel_m, cell
+        keys, order, cubes = self._index
+        kept, stamps, keys, order, cubes, grid_pts, ok = memory_add_kernel(
+            pts, depth, self.max_range_m, self.points_W, self.stamps_s, keys, order, cubes, t, self.keep_s, self.voxel_m, cell
         )
         if not ok:
             raise PerceptionError("point memory: a return lies too far from the origin to index")
         out = replace(self, points_W=kept, stamps_s=stamps)
-        out._grids[float(self.radius_m)] = (cell, grid_pts, grid_keys)
+        out.__dict__["_index"] = (keys, order, cubes)
+        out._grids[float(self.radius_m)] = (cell, grid_pts, cubes)
         return out
+
+    @cached_property
+    def _index(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """(voxel keys, the radius grid's order, its cube keys) of the points, what :meth:`add_returns` merges with.
+
+        A memory made by :meth:`add_returns` carries it; one given its points gets it
+        here.
+        """
+        p = self.points_W
+        k = np.floor(p / self.voxel_m) + _OFFSET
+        if p.shape[0] and not (float(k.min()) >= 0.0 and float(k.max()) < float(1 << _BITS)):
+            raise PerceptionError("point memory: a kept point lies too far from the origin to index")
+        k = k.astype(np.int64)
+        keys = (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
+        cubes = cell_keys_kernel(p, self.radius_m * _GRID_GROWTH)
+        order = np.argsort(cubes, kind="stable")
+        return keys, order, cubes[order]
 
     @cached_property
     def _grids(self) -> dict[float, tuple[float, NDArray[np.float64], NDArray[np.int64]]]:

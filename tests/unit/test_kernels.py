@@ -105,7 +105,7 @@ def test_rollout_verdicts_need_a_checked_free_sample_after_a_blind_run_beside_th
         (cell_keys_kernel, (np.zeros((2, 3), np.float32), 0.25)),
         (reach_tables_kernel, (np.zeros((4, 4)), np.zeros(4), np.zeros(4), 0.0, 0.0, 1.0, 2, 2, 2, 3)),
         (nearest_within_kernel, (np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2), 0.3, 0.25)),
-        (memory_add_kernel, (np.zeros((2, 3), np.float32), np.zeros(0), 3.0, np.zeros((0, 3)), np.zeros(0), 0.0, 3.0, 0.1, 0.25)),
+        (memory_add_kernel, (np.zeros((2, 3), np.float32), np.zeros(0), 3.0, np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 0.0, 3.0, 0.1, 0.25)),
         (
             escape_pick_kernel,
             (
