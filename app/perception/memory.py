@@ -18,7 +18,7 @@ real vehicle the memory is as good as the estimate's drift over ``keep_s``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 from functools import cached_property
 
 import numpy as np
@@ -109,8 +109,10 @@ class PointMemory:
         )
         if not ok:
             raise PerceptionError("point memory: a return lies too far from the origin to index")
-        out = replace(self, points_W=kept, stamps_s=stamps)
-        out.__dict__["_index"] = (keys, order, cubes)
+        # a new value with the settings checked already: no second validation
+        out = object.__new__(PointMemory)
+        out.__dict__.update({name: self.__dict__[name] for name in _SETTINGS})
+        out.__dict__.update(points_W=kept, stamps_s=stamps, _index=(keys, order, cubes))
         out._grids[float(self.radius_m)] = (cell, grid_pts, cubes)
         return out
 
@@ -122,8 +124,10 @@ class PointMemory:
         here.
         """
         p = self.points_W
+        if p.shape[0] == 0:
+            return _NO_INDEX
         k = np.floor(p / self.voxel_m) + _OFFSET
-        if p.shape[0] and not (float(k.min()) >= 0.0 and float(k.max()) < float(1 << _BITS)):
+        if not (float(k.min()) >= 0.0 and float(k.max()) < float(1 << _BITS)):
             raise PerceptionError("point memory: a kept point lies too far from the origin to index")
         k = k.astype(np.int64)
         keys = (k[:, 0] << (2 * _BITS)) | (k[:, 1] << _BITS) | k[:, 2]
@@ -170,6 +174,19 @@ class PointMemory:
             return np.full(q.shape[0], np.inf)
         cell, pts, keys = self.grid(upper)
         return nearest_within_kernel(q, pts, keys, cell, upper)
+
+
+# the fields that are settings (the rest are the points and their stamps)
+_SETTINGS = tuple(f.name for f in fields(PointMemory) if f.name not in ("points_W", "stamps_s"))
+
+
+def _no_keys() -> NDArray[np.int64]:
+    a = np.empty(0, dtype=np.int64)
+    a.flags.writeable = False
+    return a
+
+
+_NO_INDEX = (_no_keys(), _no_keys(), _no_keys())
 
 
 def frame_returns(

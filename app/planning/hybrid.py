@@ -465,13 +465,18 @@ class HybridPlanner:
         the climb (each axis's law runs on its own error), and every rollout toward
         it meets the obstacle's top.
         """
+        return self._passing_references(np.asarray(point_W, dtype=float).reshape(1, 3), p0_W)[0]
+
+    def _passing_references(self, points_W: NDArray[np.float64], p0_W: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        """:meth:`_passing_reference` of each of the points (M, 3), in one pass over them (new arrays)."""
         carry = self.cfg.escape.pass_carry_m
-        d = np.asarray(point_W, dtype=float) - np.asarray(p0_W, dtype=float)
-        n = float(np.linalg.norm(d))
-        out = np.array(point_W, dtype=float)
-        if carry > 0.0 and n > self.cfg.goal_tolerance_m:
-            out += d * (carry / n)
-        return out
+        out = np.array(points_W, dtype=float)
+        if carry > 0.0:
+            d = out - np.asarray(p0_W, dtype=float)
+            n = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
+            far = n > self.cfg.goal_tolerance_m
+            out[far] += d[far] * (carry / n[far])[:, None]
+        return list(out)
 
     def _escape_point(self, state: HybridState) -> NDArray[np.float64]:
         """The escape point being flown to (the reference itself when none is held), a copy."""
@@ -1045,14 +1050,15 @@ class HybridPlanner:
                 checked=checked,
             )
 
-        refs = {int(k): self._passing_reference(pts[k], p0_W) for k in tries}
+        refs = dict(zip(tries.tolist(), self._passing_references(pts[tries], p0_W)))
         for batch in (tries[:1], tries[1:]):
-            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, refs[int(k)], a0_W=a0_W) for k in batch]
+            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, refs[k], a0_W=a0_W) for k in batch.tolist()]
             verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
-            for k, rollout, verdict in zip(batch, rollouts, verdicts):
+            for k, rollout, verdict in zip(batch.tolist(), rollouts, verdicts):
                 if verdict.state is CollisionState.FREE:
-                    return result(int(k)), rollout, refs[int(k)]
-        return result(int(tries[0])), None, refs[int(tries[0])]
+                    return result(k), rollout, refs[k]
+        best = int(tries[0])
+        return result(best), None, refs[best]
 
     def _stoppable(self, rollout: Rollout, keep: int) -> int:
         """``keep`` cut back to the last sample from which a stop ends on the rest of the rollout.

@@ -429,7 +429,7 @@ _in_i64 = types.Array(int64, 1, "A", readonly=True)
 
 
 @numba.njit(
-    types.Tuple((int8[::1], int64[:, ::1]))(
+    types.Tuple((int8[::1], int64[:, ::1], numba.boolean))(
         _in_mat,
         _in_i64,
         _in_vec,
@@ -464,9 +464,13 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, lo
     :meth:`app.perception.memory.PointMemory.grid`), lowered to the seen map's
     (``seen_keys``, :meth:`app.planning.route.SeenMap.distance_xy`) in the near
     field and at the start, only up to the sample at which the image decides: a
-    remembered return beyond it cannot change the verdict.
+    remembered return beyond it cannot change the verdict. The last output is False
+    (and the others empty) when a sample is not finite.
     """
     m_all = p.shape[0]
+    for a in range(m_all):
+        if not (math.isfinite(p[a, 0]) and math.isfinite(p[a, 1]) and math.isfinite(p[a, 2])):
+            return np.empty(0, dtype=np.int8), np.empty((0, 4), dtype=np.int64), False
     states = np.empty(m_all, dtype=np.int8)
     check_into(p, prm, table, row_table, depth, x_r, y_r, log2, block_px, states)
     near = np.zeros(m_all, dtype=np.int8)
@@ -512,7 +516,7 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, lo
     # does, so the memory is searched up to there (the rule of rollout_verdicts)
     out = rollout_verdicts(states, near, off, off0, np.empty(0), lengths, vprm)
     if fprm[F_USE_MEM] <= 0.0:
-        return states, out
+        return states, out, True
     cell, r2 = fprm[F_MEM_CELL], r_mem * r_mem
     use_seen = fprm[F_USE_SEEN] > 0.0
     s_cell, z_m, band = fprm[F_SEEN], fprm[F_SEEN + 1], fprm[F_SEEN + 2]
@@ -538,7 +542,7 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, lo
                 out[m, 0], out[m, 1], out[m, 3] = 1, k, 1
                 break
         start += n
-    return states, out
+    return states, out, True
 
 
 @numba.njit(

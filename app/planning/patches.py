@@ -313,8 +313,6 @@ def check_rollouts(
         return []
     lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
     p_all = np.concatenate([r.p_W for r in rollouts])
-    if not np.isfinite(p_all).all():
-        raise PerceptionError("q_W contains NaN or inf")
     pf = checker.prepare(frame)
     sh = checker.shield
     fprm = np.zeros(N_F_PARAMS)
@@ -346,7 +344,7 @@ def check_rollouts(
             fprm[F_USE_SEEN] = 1.0
             fprm[F_SEEN : F_SEEN + 5] = (seen_map.cell_m, seen_map.z_m, seen_map.band_m, SeenMap.KEY_BITS, SeenMap.KEY_OFFSET)
             seen_keys = seen_map.keys
-    states_all, verdicts = check_rollouts_kernel(
+    states_all, verdicts, finite = check_rollouts_kernel(
         p_all,
         lengths,
         *checker.kernel_inputs(frame),
@@ -355,6 +353,8 @@ def check_rollouts(
         mem_keys,
         seen_keys,
     )
+    if not finite:
+        raise PerceptionError("q_W contains NaN or inf")
     out: list[RolloutCheck] = []
     start = 0
     for (state, index, blind, remembered), n in zip(verdicts.tolist(), lengths.tolist()):

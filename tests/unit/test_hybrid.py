@@ -846,6 +846,20 @@ def _escaping(pl: HybridPlanner, point, p0):
     return replace(st, mode=Mode.ESCAPE, reference_W=pl._passing_reference(esc.point_W, np.asarray(p0, float)), escape=esc)
 
 
+def test_the_escape_references_of_a_batch_are_the_floats_of_the_norm_formula() -> None:
+    pl = _planner()
+    carry, tol = pl.cfg.escape.pass_carry_m, pl.cfg.goal_tolerance_m
+    rng = np.random.default_rng(2)
+    p0 = np.array([0.3, -0.2, 1.5])
+    pts = np.concatenate([rng.normal(p0, 2.0, (200, 3)), p0 + rng.normal(0.0, tol / 4, (5, 3))])
+    got = pl._passing_references(pts, p0)
+    for point, ref in zip(pts, got):
+        d = point - p0
+        n = float(np.linalg.norm(d))
+        want = point + d * (carry / n) if n > tol else point
+        np.testing.assert_array_equal(ref, want)
+
+
 def test_the_escape_reference_is_the_point_carried_beyond_it_on_the_line_from_the_start() -> None:
     pl = _planner()
     carry = pl.cfg.escape.pass_carry_m
