@@ -42,7 +42,7 @@ from app.config import EscapeConfig
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState
-from app.perception.kernels import escape_pick_kernel, margin_kernel
+from app.perception.kernels import escape_pick_kernel, margin_kernel, rank_kernel
 
 __all__ = ["EscapeDirection", "EscapeLayout", "EscapeResult", "escape_candidates", "free_with_margin", "pick_free", "rank_candidates", "find_escape"]
 
@@ -65,6 +65,9 @@ _S = np.sqrt(0.5)
 _DIRS_YZ = np.array(
     [[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0], [_S, _S], [-_S, _S], [_S, -_S], [-_S, -_S]]
 )
+
+
+_NO_POINTS = np.empty((0, 3))
 
 
 @dataclass(frozen=True)
@@ -217,19 +220,20 @@ def rank_candidates(
     (N,) int
         Candidate indices, best first; a stable sort, so ties keep the layout order.
     """
-    score = np.asarray(distances_m, dtype=float).copy()
+    pts = np.asarray(points_W, dtype=float)
+    dist = np.asarray(distances_m, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or dist.shape != (pts.shape[0],):
+        raise PerceptionError(f"points_W (N, 3) and distances_m (N,) must match, got {pts.shape} and {dist.shape}")
+    weight, g_y, g_z = 0.0, 0.0, 0.0
     if goal_yz_m is not None and cfg.goal_line_weight > 0.0:
         g = np.asarray(goal_yz_m, dtype=float)
         if g.shape != (2,) or not np.isfinite(g).all():
             raise PerceptionError(f"goal_yz_m must be a finite 2-vector, got {goal_yz_m!r}")
-        score += cfg.goal_line_weight * np.hypot(points_W[:, 1] - g[0], points_W[:, 2] - g[1])
-    if memory_W is not None and len(memory_W):
-        m = np.asarray(memory_W, dtype=float).reshape(-1, 3)
-        d2 = ((points_W[:, None, :] - m[None, :, :]) ** 2).sum(axis=2).min(axis=1)
-        # behind every candidate that is not remembered, in their own order
-        score = score + np.where(d2 <= cfg.memory_radius_m**2, score.max() + 1.0, 0.0)
-    # rounding: equal distances computed along different paths must tie exactly
-    return np.argsort(np.round(score, 9), kind="stable")
+        weight, g_y, g_z = float(cfg.goal_line_weight), float(g[0]), float(g[1])
+    m = _NO_POINTS if memory_W is None or not len(memory_W) else np.asarray(memory_W, dtype=float).reshape(-1, 3)
+    # a candidate near a remembered point goes behind every one that is not, in their
+    # own order; rounding: equal distances computed along different paths must tie exactly
+    return rank_kernel(pts, dist, weight, g_y, g_z, m, float(cfg.memory_radius_m) ** 2)
 
 
 def find_escape(

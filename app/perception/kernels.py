@@ -59,6 +59,7 @@ __all__ = [
     "escape_pick_kernel",
     "memory_add_kernel",
     "margin_kernel",
+    "rank_kernel",
     "nearest_d2",
     "P_R_SW",
     "P_A_CW",
@@ -820,3 +821,36 @@ def escape_pick_kernel(
                     break
         start = stop
     return picks[:found].copy(), checked
+
+
+@numba.njit(
+    int64[::1](_in(float64, 2), _in(float64, 1), float64, float64, float64, _in(float64, 2), float64),
+    cache=True,
+    nogil=True,
+)
+def rank_kernel(pts, dist, weight, g_y, g_z, memory, memory_r2):  # type: ignore[no-untyped-def]
+    """The ranking of :func:`app.perception.escape.rank_candidates` (its floats, its stable order).
+
+    ``weight`` 0 leaves out the goal line (``g_y``, ``g_z``); ``memory`` (M, 3) the
+    points to stay away from (M may be 0), ``memory_r2`` the squared radius.
+    """
+    n = pts.shape[0]
+    score = np.empty(n)
+    for i in range(n):
+        score[i] = dist[i]
+        if weight > 0.0:
+            score[i] = score[i] + weight * math.hypot(pts[i, 1] - g_y, pts[i, 2] - g_z)
+    if memory.shape[0] > 0 and n > 0:
+        top = score.max() + 1.0
+        for i in range(n):
+            near = False
+            for m in range(memory.shape[0]):
+                ex, ey, ez = pts[i, 0] - memory[m, 0], pts[i, 1] - memory[m, 1], pts[i, 2] - memory[m, 2]
+                if ex * ex + ey * ey + ez * ez <= memory_r2:
+                    near = True
+                    break
+            if near:
+                score[i] = score[i] + top
+    rounded = np.empty(n)
+    np.round(score, 9, rounded)
+    return np.argsort(rounded, kind="mergesort")

@@ -1052,7 +1052,7 @@ class HybridPlanner:
 
         refs = dict(zip(tries.tolist(), self._passing_references(pts[tries], p0_W)))
         for batch in (tries[:1], tries[1:]):
-            rollouts = [self.engine.rollout(LawMode.ESCAPE, t0_s, p0_W, v0_W, refs[k], a0_W=a0_W) for k in batch.tolist()]
+            rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, [refs[k] for k in batch.tolist()], a0_W=a0_W)
             verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
             for k, rollout, verdict in zip(batch.tolist(), rollouts, verdicts):
                 if verdict.state is CollisionState.FREE:

@@ -210,6 +210,31 @@ class RolloutEngine:
         t, P, V, A = rollout_kernel(float(t0_s), p0, v0, ref, self._gains[mode], a0, n, self._limits)
         return Rollout(mode=mode, t_s=t, p_W=P, v_W=V, a_W=A, reference_W=ref)
 
+    def rollouts(
+        self,
+        mode: LawMode,
+        t0_s: float,
+        p0_W: ArrayLike,
+        v0_W: ArrayLike,
+        references_W: list[NDArray[np.float64]],
+        a0_W: ArrayLike | None = None,
+    ) -> list[Rollout]:
+        """:meth:`rollout` toward each of ``references_W`` from the same start (the start checked once)."""
+        if not references_W:
+            return []
+        p0 = finite3("p0_W", p0_W)
+        v0 = finite3("v0_W", v0_W)
+        if not math.isfinite(t0_s):
+            raise PlanningError(f"t0_s must be finite, got {t0_s!r}")
+        a0 = _NO_ACCELERATION if a0_W is None else finite3("a0_W", a0_W)
+        gains, t0, n = self._gains[mode], float(t0_s), self.n_total
+        out = []
+        for r in references_W:
+            ref = finite3("reference_W", r)
+            t, P, V, A = rollout_kernel(t0, p0, v0, ref, gains, a0, n, self._limits)
+            out.append(Rollout(mode=mode, t_s=t, p_W=P, v_W=V, a_W=A, reference_W=ref))
+        return out
+
 
 _NO_ACCELERATION = np.full(3, math.nan)  # the kernel's "unknown" (it never writes its inputs)
 

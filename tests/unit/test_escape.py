@@ -176,3 +176,28 @@ def test_picking_in_ranking_order_gives_the_first_free_candidates_of_the_whole_c
         pick_free(checker, frame, pts, np.zeros_like(order), cfg, 1)
     with pytest.raises(PerceptionError, match="count"):
         pick_free(checker, frame, pts, order, cfg, 0)
+
+
+def _ranked_by_numpy(points, dist, cfg, goal_yz, memory):
+    """The ranking's definition, one array operation at a time."""
+    score = np.asarray(dist, dtype=float).copy()
+    if goal_yz is not None and cfg.goal_line_weight > 0.0:
+        score += cfg.goal_line_weight * np.hypot(points[:, 1] - goal_yz[0], points[:, 2] - goal_yz[1])
+    if memory is not None and len(memory):
+        d2 = ((points[:, None, :] - memory[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+        score = score + np.where(d2 <= cfg.memory_radius_m**2, score.max() + 1.0, 0.0)
+    return np.argsort(np.round(score, 9), kind="stable")
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_the_ranking_is_the_stable_order_of_its_rounded_scores(seed) -> None:
+    rng = np.random.default_rng(seed)
+    cfg = EscapeConfig(goal_line_weight=[0.0, 0.5, 2.0][seed % 3], memory_radius_m=0.6)
+    q = rng.normal([2.5, 0.0, 1.5], [0.3, 1.0, 0.3])
+    pts, _, dist = escape_candidates(q, cfg)
+    memory = [None, np.empty((0, 3)), rng.normal(q, 1.0, (int(rng.integers(1, 6)), 3))][seed % 3 if seed < 9 else 2]
+    goal = rng.normal([0.0, 1.5], 0.5) if seed % 2 else np.array([q[1], q[2]])  # on the goal line: ties
+    np.testing.assert_array_equal(rank_candidates(pts, dist, cfg, goal, memory), _ranked_by_numpy(pts, dist, cfg, goal, memory))
+    np.testing.assert_array_equal(rank_candidates(pts, dist, cfg), _ranked_by_numpy(pts, dist, cfg, None, None))
+    with pytest.raises(PerceptionError, match="must match"):
+        rank_candidates(pts, dist[:-1], cfg)

@@ -19,6 +19,7 @@ from app.perception.kernels import (
     escape_pick_kernel,
     memory_add_kernel,
     nearest_within_kernel,
+    rank_kernel,
     reach_tables_kernel,
 )
 from app.perception.memory import frame_returns
@@ -127,6 +128,7 @@ def test_rollout_verdicts_need_a_checked_free_sample_after_a_blind_run_beside_th
                 1,
             ),
         ),
+        (rank_kernel, (np.zeros((2, 3), np.float32), np.zeros(2), 1.0, 0.0, 1.5, np.zeros((0, 3)), 0.36)),
         (seen_add_kernel, (np.zeros((2, 3)), np.zeros(0), 3.0, np.zeros(2), 0.1, 1.5, 0.4, 31, 1 << 30)),
         (
             check_rollouts_kernel,

@@ -762,3 +762,15 @@ def test_the_fused_check_refuses_points_that_are_not_finite() -> None:
     r.p_W[5, 1] = np.nan
     with pytest.raises(PerceptionError, match="NaN or inf"):
         check_rollouts(CHECKER, _wall_frame(5.0), [r])
+
+
+def test_a_batch_of_rollouts_from_one_start_equals_the_rollouts_one_by_one() -> None:
+    refs = [np.array([3.0, y, 1.7]) for y in (-2.0, 0.0, 1.5)]
+    batch = ENGINE.rollouts(LawMode.ESCAPE, 2.0, (0.3, 0.1, 1.5), (1.2, 0.0, 0.1), refs, a0_W=(0.5, 0.0, 0.0))
+    for r, ref in zip(batch, refs):
+        one = ENGINE.rollout(LawMode.ESCAPE, 2.0, (0.3, 0.1, 1.5), (1.2, 0.0, 0.1), ref, a0_W=(0.5, 0.0, 0.0))
+        for a, b in ((r.t_s, one.t_s), (r.p_W, one.p_W), (r.v_W, one.v_W), (r.a_W, one.a_W), (r.reference_W, one.reference_W)):
+            np.testing.assert_array_equal(a, b)
+    assert ENGINE.rollouts(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), []) == []
+    with pytest.raises(PlanningError, match="reference_W"):
+        ENGINE.rollouts(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), [np.array([np.nan, 0.0, 0.0])])
