@@ -98,6 +98,9 @@ def run(quick: bool = False) -> dict[str, Any]:
     apf_s: list[float] = []
     escapes = 0
     patches = 0
+    # each planner as it flies: a frame prepared, then that planner's step. The two
+    # run in loops of their own: one flight runs one planner, and a step of the other
+    # in between would evict the measured one's data from the caches.
     for _ in range(reps):
         for blocked, frame in frames:
             # a fresh frame object, so the checker really prepares it
@@ -115,6 +118,9 @@ def run(quick: bool = False) -> dict[str, Any]:
             (plan_escape_s if escaped else plan_free_s).append(t3 - t2)
             escapes += escaped
             patches += patch is not None
+    for _ in range(reps):
+        for blocked, frame in frames:
+            f = DepthFrame(frame.depth_m, frame.stamp_s, frame.R_WB, frame.p_WB_W, camera, frame.seq)
             apf.checker.prepare(f)
             a_state = apf.initial_state(vs, goal)
             t4 = time.perf_counter()

@@ -56,3 +56,18 @@ def test_distinct_setpoints_drops_only_a_close_identical_copy() -> None:
     # MAVSDK's 50 ms re-send of a stale setpoint stay
     assert distinct_setpoints(t, sp).tolist() == [True, True, False, True, True, True]
     assert distinct_setpoints(t, np.array([[0.0], [1.0], [1.5], [1.0], [2.0], [2.0]])).all()
+
+
+def test_the_planner_benchmark_times_escaping_and_free_cycles_of_each_planner() -> None:
+    import math
+
+    from app.bench.planner import run
+
+    out = run(quick=True)
+    assert out["cycles"] == 2 * 2 * 20 and out["frame_px"] == [640, 360]
+    # the blocked scenes make the hybrid planner switch to ESCAPE and still queue a patch
+    assert out["escape_cycle_fraction"] == 0.5 and out["patch_fraction"] == 1.0
+    for key in ("plan_cycle_p50_ms", "plan_cycle_p99_ms", "plan_free_cycle_p99_ms", "plan_escape_cycle_p99_ms", "apf_cycle_p99_ms", "route_p50_ms"):
+        assert math.isfinite(out[key]) and out[key] > 0.0, key
+    assert out["plan_cycle_p50_ms"] <= out["plan_cycle_p99_ms"] <= out["plan_cycle_max_ms"]
+    assert out["route_direct"] is False  # the blocked scenes' returns are in the way
