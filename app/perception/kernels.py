@@ -315,6 +315,38 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _far(x, min_range):  # type: ignore[no-untyped-def]
+    """A depth pixel as a float, NaN and values below ``min_range`` as +inf."""
+    v = float(x)
+    return v if v >= min_range else math.inf
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _median9(p0, p1, p2, p3, p4, p5, p6, p7, p8):  # type: ignore[no-untyped-def]
+    """The 5th smallest of nine values, by the 19 compare-exchanges of Paeth's median network."""
+    p1, p2 = min(p1, p2), max(p1, p2)
+    p4, p5 = min(p4, p5), max(p4, p5)
+    p7, p8 = min(p7, p8), max(p7, p8)
+    p0, p1 = min(p0, p1), max(p0, p1)
+    p3, p4 = min(p3, p4), max(p3, p4)
+    p6, p7 = min(p6, p7), max(p6, p7)
+    p1, p2 = min(p1, p2), max(p1, p2)
+    p4, p5 = min(p4, p5), max(p4, p5)
+    p7, p8 = min(p7, p8), max(p7, p8)
+    p0, p3 = min(p0, p3), max(p0, p3)
+    p5, p8 = min(p5, p8), max(p5, p8)
+    p4, p7 = min(p4, p7), max(p4, p7)
+    p3, p6 = min(p3, p6), max(p3, p6)
+    p1, p4 = min(p1, p4), max(p1, p4)
+    p2, p5 = min(p2, p5), max(p2, p5)
+    p4, p7 = min(p4, p7), max(p4, p7)
+    p4, p2 = min(p4, p2), max(p4, p2)
+    p6, p4 = min(p6, p4), max(p6, p4)
+    p4, p2 = min(p4, p2), max(p4, p2)
+    return p4
+
+
 @numba.njit(
     types.Tuple((float64[:, ::1], float64[::1]))(
         _in(float32, 2), int64, int64, int64, int64, int64, float64, float64, float64, float64, float64, float64
@@ -332,25 +364,24 @@ def block_returns_kernel(depth, b, h, w, g, first, min_range, max_range, fx, fy,
     :func:`app.perception.memory.frame_returns`.
     """
     med = np.empty((h, w))
-    vals = np.empty(9)
     n = 0
     for i in range(h):
+        r0, r1, r2 = i * b + first, i * b + first + g, i * b + first + 2 * g
         for j in range(w):
-            m = 0
-            for r in range(3):
-                for c in range(3):
-                    x = float(depth[i * b + first + g * r, j * b + first + g * c])
-                    if not (x >= min_range):
-                        x = math.inf
-                    # insertion into the sorted prefix
-                    k = m
-                    while k > 0 and vals[k - 1] > x:
-                        vals[k] = vals[k - 1]
-                        k -= 1
-                    vals[k] = x
-                    m += 1
-            med[i, j] = vals[4]
-            if vals[4] <= max_range:
+            c0, c1, c2 = j * b + first, j * b + first + g, j * b + first + 2 * g
+            d = _median9(
+                _far(depth[r0, c0], min_range),
+                _far(depth[r0, c1], min_range),
+                _far(depth[r0, c2], min_range),
+                _far(depth[r1, c0], min_range),
+                _far(depth[r1, c1], min_range),
+                _far(depth[r1, c2], min_range),
+                _far(depth[r2, c0], min_range),
+                _far(depth[r2, c1], min_range),
+                _far(depth[r2, c2], min_range),
+            )
+            med[i, j] = d
+            if d <= max_range:
                 n += 1
     rays = np.empty((n, 3))
     dz = np.empty(n)

@@ -1025,9 +1025,10 @@ class HybridPlanner:
         (:func:`~app.perception.escape.pick_free`); the first FREE one is the
         thesis's escape point. The path to it matters too:
         the ESCAPE law flies straight at it and may clip the obstacle's corner, so the
-        first ``escape.max_rollouts`` FREE candidates are rolled out (the best one
-        alone first, the others in one batch check only when it fails) and the first
-        whose whole rollout is FREE wins. With ``escape.pass_carry_m`` each is rolled
+        first ``escape.max_rollouts`` FREE candidates are rolled out and checked in
+        one batch, and the first whose whole rollout is FREE wins. (Rolling out the
+        best one alone first saved the others only rarely: in lockstep flights over
+        10 worlds its rollout was FREE in 21 of 378 searches.) With ``escape.pass_carry_m`` each is rolled
         out toward its carried reference (:meth:`_passing_reference`), which is the
         reference returned; falling back to the point itself where that rollout is
         not FREE was tried and is slower (the law then converges on the point). When
@@ -1051,12 +1052,12 @@ class HybridPlanner:
             )
 
         refs = dict(zip(tries.tolist(), self._passing_references(pts[tries], p0_W)))
-        for batch in (tries[:1], tries[1:]):
-            rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, [refs[k] for k in batch.tolist()], a0_W=a0_W)
-            verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
-            for k, rollout, verdict in zip(batch.tolist(), rollouts, verdicts):
-                if verdict.state is CollisionState.FREE:
-                    return result(k), rollout, refs[k]
+        order = tries.tolist()
+        rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, [refs[k] for k in order], a0_W=a0_W)
+        verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
+        for k, rollout, verdict in zip(order, rollouts, verdicts):
+            if verdict.state is CollisionState.FREE:
+                return result(k), rollout, refs[k]
         best = int(tries[0])
         return result(best), None, refs[best]
 

@@ -175,3 +175,19 @@ def test_kernels_are_compiled_ahead_and_never_compile_for_other_types_in_flight(
     assert len(kernel.signatures) == 1
     with pytest.raises(TypeError, match="No matching definition"):
         kernel(*args)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_block_return_is_the_fifth_smallest_of_its_lattice_holes_and_near_pixels_far(seed) -> None:
+    rng = np.random.default_rng(seed)
+    h, w, b, g, first = 9, 16, 4, 1, 1
+    values = [0.05, 0.5, 1.0, 1.0, 2.5, np.nan, 9.0]
+    depth = (rng.choice(values, (h * b, w * b)) if seed % 2 else rng.uniform(0.0, 6.0, (h * b, w * b))).astype(np.float32)
+    _, dz = block_returns_kernel(depth, b, h, w, g, first, 0.1, 4.0, 320.0, 320.0, 31.5, 17.5)
+    want = []
+    for i in range(h):
+        for j in range(w):
+            lattice = [float(depth[i * b + first + g * r, j * b + first + g * c]) for r in range(3) for c in range(3)]
+            want.append(sorted(x if x >= 0.1 else np.inf for x in lattice)[4])
+    want = np.array(want)
+    np.testing.assert_array_equal(dz, want[want <= 4.0])
