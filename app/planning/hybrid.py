@@ -1093,13 +1093,15 @@ class HybridPlanner:
         n_h = self.engine.n_h
         p, v = rollout.p_W[1 : n_h + 1], rollout.v_W[1 : n_h + 1]
         slow = np.einsum("ij,ij->i", v, v) <= self.cfg.stop_speed_m_s**2
-        if state.mode is Mode.GOAL:
-            there = state.goal.reached(p[:, 0], self.cfg.goal_tolerance_m)
-        else:
-            d = p - state.reference_W
-            there = np.einsum("ij,ij->i", d, d) <= self.cfg.goal_tolerance_m**2
-        hits = np.flatnonzero(slow & there)
-        keep = int(hits[0]) + 1 if hits.size else n_h
+        keep = n_h
+        if slow.any():  # (at speed all the way, as most patches are, no guard can fire)
+            if state.mode is Mode.GOAL:
+                there = state.goal.reached(p[:, 0], self.cfg.goal_tolerance_m)
+            else:
+                d = p - state.reference_W
+                there = np.einsum("ij,ij->i", d, d) <= self.cfg.goal_tolerance_m**2
+            hits = np.flatnonzero(slow & there)
+            keep = int(hits[0]) + 1 if hits.size else n_h
         if state.mode is Mode.ESCAPE:
             passed = np.flatnonzero(self._passed(state, p[:keep]))
             if passed.size:

@@ -559,10 +559,15 @@ def seen_add_kernel(p, depth, max_depth, keys, cell, z_m, band, bits, offset):  
     them when ``depth`` is empty).
     What :meth:`app.planning.route.SeenMap.add` keeps (``np.union1d`` of the two).
     While ``keys`` are sorted and distinct (as this leaves them), only the new keys
-    are sorted, and the two merged. ``ok`` is False when a point lies too far from
-    the origin to index (or is NaN).
+    not among them are sorted, and the two merged. ``ok`` is False when a point
+    lies too far from the origin to index (or is NaN).
     """
     n = p.shape[0]
+    distinct = True
+    for i in range(1, keys.shape[0]):
+        if keys[i] <= keys[i - 1]:
+            distinct = False
+            break
     new = np.empty(n, dtype=np.int64)
     m = 0
     lim = float(1 << bits)
@@ -573,14 +578,17 @@ def seen_add_kernel(p, depth, max_depth, keys, cell, z_m, band, bits, offset):  
         fy = math.floor(p[i, 1] / cell) + offset
         if not (fx >= 0.0 and fx < lim and fy >= 0.0 and fy < lim):
             return keys.copy(), False
-        new[m] = (int64(fx) << bits) | int64(fy)
+        key = (int64(fx) << bits) | int64(fy)
+        if distinct and keys.shape[0] > 0:
+            # most returns fall in cells already mapped: only the others are merged
+            at = np.searchsorted(keys, key)
+            if at < keys.shape[0] and keys[at] == key:
+                continue
+        new[m] = key
         m += 1
+    if m == 0 and distinct:
+        return keys.copy(), True
     new = np.sort(new[:m])
-    distinct = True
-    for i in range(1, keys.shape[0]):
-        if keys[i] <= keys[i - 1]:
-            distinct = False
-            break
     if not distinct:
         both = np.empty(keys.shape[0] + m, dtype=np.int64)
         both[: keys.shape[0]] = keys
