@@ -54,6 +54,7 @@ __all__ = [
     "block_returns_kernel",
     "cell_keys_kernel",
     "nearest_within_kernel",
+    "CHECK_INPUT_TYPES",
     "check_into",
     "check_rows",
     "escape_pick_kernel",
@@ -92,6 +93,20 @@ _FREE, _COLLISION, _OUT_OF_VIEW = 0, 1, 2
 def _in(dtype: types.Type, ndim: int) -> types.Array:
     """An input array type of any layout, writable or not (e.g. a frame decoded in place)."""
     return types.Array(dtype, ndim, "A", readonly=True)
+
+
+# the types of what follows the points in a call of check_kernel (the prepared
+# frame's parameters, tables and depth, the pixel coordinates, log2, the block side)
+CHECK_INPUT_TYPES = (
+    _in(float64, 1),
+    _in(float32, 4),
+    _in(float32, 3),
+    _in(float32, 2),
+    _in(float64, 1),
+    _in(float64, 1),
+    _in(int64, 1),
+    int64,
+)
 
 
 @numba.njit(types.UniTuple(float64, 2)(float64, float64, float64, float64, float64), cache=True, nogil=True)
@@ -286,22 +301,7 @@ def check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
     check_rows(q_W, np.arange(q_W.shape[0]), prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
 
 
-@numba.njit(
-    int8[::1](
-        _in(float64, 2),
-        _in(float64, 1),
-        _in(float32, 4),
-        _in(float32, 3),
-        _in(float32, 2),
-        _in(float64, 1),
-        _in(float64, 1),
-        _in(int64, 1),
-        int64,
-    ),
-    cache=True,
-    nogil=True,
-    error_model="numpy",
-)
+@numba.njit(int8[::1](_in(float64, 2), *CHECK_INPUT_TYPES), cache=True, nogil=True, error_model="numpy")
 def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  # type: ignore[no-untyped-def]
     """P(q) (0 FREE, 1 COLLISION, 2 OUT_OF_VIEW) of each row of ``q_W`` (N, 3) in F_W.
 
@@ -404,9 +404,9 @@ _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 
 
-@numba.njit(int64[::1](_in(float64, 2), float64), cache=True, nogil=True)
-def cell_keys_kernel(p, cell):  # type: ignore[no-untyped-def]
-    """Packed keys of the cubes of side ``cell`` that hold the points ``p`` (N, 3)."""
+@numba.njit(cache=True, nogil=True)
+def _cube_keys(p, cell):  # type: ignore[no-untyped-def]
+    """:func:`cell_keys_kernel`, for the loops that call it."""
     n = p.shape[0]
     out = np.empty(n, dtype=np.int64)
     for k in range(n):
@@ -415,6 +415,12 @@ def cell_keys_kernel(p, cell):  # type: ignore[no-untyped-def]
         cz = int64(math.floor(p[k, 2] / cell)) + _KEY_OFFSET
         out[k] = (cx << (2 * _KEY_BITS)) | (cy << _KEY_BITS) | cz
     return out
+
+
+@numba.njit(int64[::1](_in(float64, 2), float64), cache=True, nogil=True)
+def cell_keys_kernel(p, cell):  # type: ignore[no-untyped-def]
+    """Packed keys of the cubes of side ``cell`` that hold the points ``p`` (N, 3)."""
+    return _cube_keys(p, cell)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -522,19 +528,6 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
             for i in range(H):
                 rows[k, j, i] = np.inf
     return reach, table, rows
-
-
-@numba.njit(cache=True, nogil=True)
-def _cube_keys(p, cell):  # type: ignore[no-untyped-def]
-    """:func:`cell_keys_kernel`'s keys, for the loops that call it."""
-    n = p.shape[0]
-    out = np.empty(n, dtype=np.int64)
-    for k in range(n):
-        cx = int64(math.floor(p[k, 0] / cell)) + _KEY_OFFSET
-        cy = int64(math.floor(p[k, 1] / cell)) + _KEY_OFFSET
-        cz = int64(math.floor(p[k, 2] / cell)) + _KEY_OFFSET
-        out[k] = (cx << (2 * _KEY_BITS)) | (cy << _KEY_BITS) | cz
-    return out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -722,6 +715,18 @@ def memory_add_kernel(returns, depth, max_depth, old_pts, old_stamps, old_keys, 
     return pts, stamps, keys_out, order, cubes, gpts, True
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _usable(states, p, k, d, steps, dirs, margin_steps, margin_planes):  # type: ignore[no-untyped-def]
+    """Whether candidate (plane p, ring k, direction d) and its margin are FREE (0) in ``states``."""
+    for j in range(margin_steps + 1):
+        if states[(p * steps + k + j) * dirs + d] != 0:
+            return False
+    for j in range(1, margin_planes + 1):
+        if states[((p + j) * steps + k) * dirs + d] != 0:
+            return False
+    return True
+
+
 @numba.njit(
     numba.boolean[::1](types.Array(int8, 1, "A", readonly=True), int64, int64, int64, int64, int64),
     cache=True,
@@ -738,17 +743,7 @@ def margin_kernel(states, planes, steps, dirs, margin_steps, margin_planes):  # 
     for p in range(planes - margin_planes):
         for k in range(steps - margin_steps):
             for d in range(dirs):
-                ok = True
-                for j in range(margin_steps + 1):
-                    if states[(p * steps + k + j) * dirs + d] != 0:
-                        ok = False
-                        break
-                if ok:
-                    for j in range(1, margin_planes + 1):
-                        if states[((p + j) * steps + k) * dirs + d] != 0:
-                            ok = False
-                            break
-                out[(p * steps + k) * dirs + d] = ok
+                out[(p * steps + k) * dirs + d] = _usable(states, p, k, d, steps, dirs, margin_steps, margin_planes)
     return out
 
 
@@ -762,14 +757,7 @@ def margin_kernel(states, planes, steps, dirs, margin_steps, margin_planes):  # 
         int64,
         int64,
         int64,
-        _in(float64, 1),
-        _in(float32, 4),
-        _in(float32, 3),
-        _in(float32, 2),
-        _in(float64, 1),
-        _in(float64, 1),
-        _in(int64, 1),
-        int64,
+        *CHECK_INPUT_TYPES,
     ),
     cache=True,
     nogil=True,
@@ -835,17 +823,7 @@ def escape_pick_kernel(
             k, d = rest // dirs, rest % dirs
             if p >= planes - margin_planes or k >= steps - margin_steps:
                 continue
-            ok = True
-            for j in range(margin_steps + 1):
-                if states[(p * steps + k + j) * dirs + d] != 0:
-                    ok = False
-                    break
-            if ok:
-                for j in range(1, margin_planes + 1):
-                    if states[((p + j) * steps + k) * dirs + d] != 0:
-                        ok = False
-                        break
-            if ok:
+            if _usable(states, p, k, d, steps, dirs, margin_steps, margin_planes):
                 picks[found] = c
                 found += 1
                 if found == k_max:

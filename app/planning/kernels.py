@@ -27,7 +27,7 @@ import numba
 import numpy as np
 from numba import float64, int8, int64, types
 
-from app.perception.kernels import P_COVER, P_P_WC, P_PSI, P_R_SW, P_R_WC, check_into, nearest_d2
+from app.perception.kernels import CHECK_INPUT_TYPES, P_COVER, P_P_WC, P_PSI, P_R_SW, P_R_WC, check_into, nearest_d2
 
 __all__ = [
     "rollout_kernel",
@@ -432,14 +432,7 @@ _in_i64 = types.Array(int64, 1, "A", readonly=True)
     types.Tuple((int8[::1], int64[:, ::1], numba.boolean))(
         _in_mat,
         _in_i64,
-        _in_vec,
-        types.Array(numba.float32, 4, "A", readonly=True),
-        types.Array(numba.float32, 3, "A", readonly=True),
-        types.Array(numba.float32, 2, "A", readonly=True),
-        _in_vec,
-        _in_vec,
-        _in_i64,
-        int64,
+        *CHECK_INPUT_TYPES,
         _in_vec,
         _in_mat,
         _in_i64,

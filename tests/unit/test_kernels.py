@@ -96,6 +96,19 @@ def test_rollout_verdicts_need_a_checked_free_sample_after_a_blind_run_beside_th
     assert out.tolist() == [[0, -1, 3, 0], [2, 1, 3, 0], [0, -1, 2, 0]]
 
 
+# what follows the points in a call of check_kernel (and of the loops that check)
+_CHECK_INPUTS = (
+    np.zeros(46),
+    np.zeros((1, 1, 1, 1), np.float32),
+    np.zeros((1, 1, 1), np.float32),
+    np.zeros((1, 1), np.float32),
+    np.zeros(1),
+    np.zeros(1),
+    np.zeros(2, np.int64),
+    1,
+)
+
+
 @pytest.mark.parametrize(
     "kernel, args",
     [
@@ -107,66 +120,18 @@ def test_rollout_verdicts_need_a_checked_free_sample_after_a_blind_run_beside_th
         (reach_tables_kernel, (np.zeros((4, 4)), np.zeros(4), np.zeros(4), 0.0, 0.0, 1.0, 2, 2, 2, 3)),
         (nearest_within_kernel, (np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2), 0.3, 0.25)),
         (memory_add_kernel, (np.zeros((2, 3), np.float32), np.zeros(0), 3.0, np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), 0.0, 3.0, 0.1, 0.25)),
-        (
-            escape_pick_kernel,
-            (
-                np.zeros((2, 3), np.float32),
-                np.arange(2),
-                1,
-                1,
-                2,
-                1,
-                0,
-                0,
-                np.zeros(46),
-                np.zeros((1, 1, 1, 1), np.float32),
-                np.zeros((1, 1, 1), np.float32),
-                np.zeros((1, 1), np.float32),
-                np.zeros(1),
-                np.zeros(1),
-                np.zeros(2, np.int64),
-                1,
-            ),
-        ),
+        (escape_pick_kernel, (np.zeros((2, 3), np.float32), np.arange(2), 1, 1, 2, 1, 0, 0, *_CHECK_INPUTS)),
         (rank_kernel, (np.zeros((2, 3), np.float32), np.zeros(2), 1.0, 0.0, 1.5, np.zeros((0, 3)), 0.36)),
         (seen_add_kernel, (np.zeros((2, 3)), np.zeros(0), 3.0, np.zeros(2), 0.1, 1.5, 0.4, 31, 1 << 30)),
         (
             check_rollouts_kernel,
-            (
-                np.zeros((1, 3), np.float32),
-                np.array([1]),
-                np.zeros(46),
-                np.zeros((1, 1, 1, 1), np.float32),
-                np.zeros((1, 1, 1), np.float32),
-                np.zeros((1, 1), np.float32),
-                np.zeros(1),
-                np.zeros(1),
-                np.zeros(2, np.int64),
-                1,
-                np.zeros(20),
-                np.zeros((0, 3)),
-                np.zeros(0, np.int64),
-                np.zeros(0, np.int64),
-            ),
+            (np.zeros((1, 3), np.float32), np.array([1]), *_CHECK_INPUTS, np.zeros(20), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)),
         ),
         (
             rollout_verdicts_kernel,
             (np.zeros(3, np.int64), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(0), np.array([3]), np.zeros(5)),
         ),
-        (
-            check_kernel,
-            (
-                np.zeros((1, 3), np.float32),
-                np.zeros(45),
-                np.zeros((1, 1, 1, 1), np.float32),
-                np.zeros((1, 1, 1), np.float32),
-                np.zeros((1, 1), np.float32),
-                np.zeros(1),
-                np.zeros(1),
-                np.zeros(2, np.int64),
-                1,
-            ),
-        ),
+        (check_kernel, (np.zeros((1, 3), np.float32), *_CHECK_INPUTS)),
     ],
 )
 def test_kernels_are_compiled_ahead_and_never_compile_for_other_types_in_flight(kernel, args) -> None:
