@@ -68,6 +68,7 @@ _DIRS_YZ = np.array(
 
 
 _NO_POINTS = np.empty((0, 3))
+_NO_POINTS.flags.writeable = False
 
 
 @dataclass(frozen=True)

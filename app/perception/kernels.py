@@ -11,12 +11,13 @@
 - :func:`memory_add_kernel`: a frame's returns merged into the point memory, one a
   voxel, with the search grid of its radius
   (:meth:`~app.perception.memory.PointMemory.add_returns`);
-- :func:`margin_kernel`: the escape candidates free with their margins
-  (:func:`app.perception.escape.free_with_margin`).
+- :func:`margin_kernel`, :func:`rank_kernel`, :func:`escape_pick_kernel`: the
+  escape search's margins, ranking, and walk along the ranking that checks a
+  candidate only when it is needed (:mod:`app.perception.escape`).
 
-:func:`check_into` and :func:`nearest_d2` are the check's and the search's loops
-for other compiled loops to call (the planner's fused rollout check,
-:func:`app.planning.kernels.check_rollouts_kernel`).
+:func:`check_into`, :func:`check_rows` and :func:`nearest_d2` are the check's and
+the search's loops for other compiled loops to call (the escape walk, the
+planner's fused rollout check :func:`app.planning.kernels.check_rollouts_kernel`).
 
 A plan cycle checks a few hundred shields; vectorised over them, numpy spent most of
 its time in per-call overhead (about a hundred array operations a batch, each a few
@@ -592,8 +593,8 @@ def memory_add_kernel(returns, depth, max_depth, old_pts, old_stamps, old_keys, 
 
     The returns (N, 3) seen at ``t`` whose optical ``depth`` (N,) is at most
     ``max_depth`` (all of them when ``depth`` is empty), and the kept points younger
-    than ``keep_s``, one a ``voxel`` cube: the first of each cube with the new ones
-    first, in the order of the cubes' packed keys (what ``np.unique(key,
+    than ``keep_s``, one a voxel of side ``voxel``: the first of each voxel with the
+    new ones first, in the order of the voxels' packed keys (what ``np.unique(key,
     return_index=True)`` picks). ``old_keys`` are the kept points' voxel keys; while
     they are in that order (as this leaves them), only the new points are sorted and
     the two merged. Then the search grid for cubes of side ``cell``
@@ -635,7 +636,7 @@ def memory_add_kernel(returns, depth, max_depth, old_pts, old_stamps, old_keys, 
         while a < fn.shape[0] or b < n_old:
             if b >= n_old or (a < fn.shape[0] and k_new[fn[a]] <= old_keys[b]):
                 if b < n_old and k_new[fn[a]] == old_keys[b]:
-                    b += 1  # the newer sighting of that cube stays
+                    b += 1  # the newer sighting of that voxel stays
                 pick[m] = fn[a]
                 a += 1
             else:

@@ -468,7 +468,11 @@ class HybridPlanner:
         return self._passing_references(np.asarray(point_W, dtype=float).reshape(1, 3), p0_W)[0]
 
     def _passing_references(self, points_W: NDArray[np.float64], p0_W: NDArray[np.float64]) -> list[NDArray[np.float64]]:
-        """:meth:`_passing_reference` of each of the points (M, 3), in one pass over them (new arrays)."""
+        """:meth:`_passing_reference` of each of the points (M, 3), in one pass over them (new arrays).
+
+        The distance is the square root of the squares summed in order: the floats of
+        numpy's norm of a 3-vector (a test compares them).
+        """
         carry = self.cfg.escape.pass_carry_m
         out = np.array(points_W, dtype=float)
         if carry > 0.0:
@@ -1028,8 +1032,8 @@ class HybridPlanner:
         first ``escape.max_rollouts`` FREE candidates are rolled out and checked in
         one batch, and the first whose whole rollout is FREE wins. (Rolling out the
         best one alone first saved the others only rarely: in lockstep flights over
-        10 worlds its rollout was FREE in 21 of 378 searches.) With ``escape.pass_carry_m`` each is rolled
-        out toward its carried reference (:meth:`_passing_reference`), which is the
+        10 worlds its rollout was FREE in 21 of 378 searches.) With
+        ``escape.pass_carry_m`` each is rolled out toward its carried reference (:meth:`_passing_reference`), which is the
         reference returned; falling back to the point itself where that rollout is
         not FREE was tried and is slower (the law then converges on the point). When
         none is, the best FREE candidate is returned with no rollout. None when no
@@ -1051,11 +1055,11 @@ class HybridPlanner:
                 checked=checked,
             )
 
-        refs = dict(zip(tries.tolist(), self._passing_references(pts[tries], p0_W)))
-        order = tries.tolist()
-        rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, [refs[k] for k in order], a0_W=a0_W)
+        picked = tries.tolist()
+        refs = dict(zip(picked, self._passing_references(pts[tries], p0_W)))
+        rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, [refs[k] for k in picked], a0_W=a0_W)
         verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
-        for k, rollout, verdict in zip(order, rollouts, verdicts):
+        for k, rollout, verdict in zip(picked, rollouts, verdicts):
             if verdict.state is CollisionState.FREE:
                 return result(k), rollout, refs[k]
         best = int(tries[0])

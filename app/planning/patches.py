@@ -391,6 +391,8 @@ def check_rollouts(
 
 _NO_POINTS = np.empty((0, 3))
 _NO_KEYS = np.empty(0, dtype=np.int64)
+_NO_POINTS.flags.writeable = False
+_NO_KEYS.flags.writeable = False
 # how many times harder than a_max and j_max a stop may brake to end on its path
 STOP_MAX_BOOST = 3.0
 
