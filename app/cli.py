@@ -254,8 +254,10 @@ def _dispatch(args: argparse.Namespace) -> int:
             if args.what != "stream":
                 raise UsageError("--realtime-priority applies to 'bench stream' only")
             kwargs["realtime_priority"] = _realtime_priority(args.realtime_priority)
-        if kwargs.get("streamer_in") == "loop" and kwargs.get("realtime_priority") is not None:
-            raise UsageError("--realtime-priority applies to the streamer's own thread, not --streamer-in loop")
+        if kwargs.get("streamer_in") == "loop":
+            if kwargs.get("realtime_priority") is not None:
+                raise UsageError("--realtime-priority applies to the streamer's own thread, not --streamer-in loop")
+            kwargs["realtime_priority"] = None  # the event loop is time-shared
         if kwargs.get("streamer_in", "thread") == "thread" and kwargs.get("spin_s", 0.0) > 0:
             raise UsageError("--spin-ms applies to the event-loop streamer: add --streamer-in loop")
         result = _load(BENCHES[args.what])(**kwargs)

@@ -418,8 +418,9 @@ def run(
         the event loop.
     realtime_priority : int or None
         SCHED_FIFO priority of the streamer's thread and of libmavsdk's threads, as
-        ``depthpilot run --realtime-priority``; None: time-shared. Where the system
-        refuses, ``realtime_refused`` says why and the numbers are time-shared ones.
+        ``depthpilot run --realtime-priority``; None: time-shared (what
+        ``streamer_in="loop"`` needs). Where the system refuses, ``realtime_refused``
+        says why and the numbers are time-shared ones.
     """
     from app.launch import planner_placement
 
@@ -429,7 +430,9 @@ def run(
     if streamer_in not in ("thread", "loop"):
         raise DepthpilotError(f"streamer_in must be 'thread' or 'loop', not {streamer_in!r}")
     if streamer_in == "loop" and realtime_priority is not None:
-        realtime_priority = None  # a priority is the streamer thread's; the loop is time-shared
+        raise DepthpilotError(
+            "a real-time priority is the streamer thread's: with streamer_in='loop' pass realtime_priority=None"
+        )
     if streamer_in == "thread" and spin_s > 0:
         raise DepthpilotError("spin applies to the event-loop streamer (streamer_in='loop')")
 
@@ -521,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
         return receiver_main(args.port)
     if args.what == "camera":
         return camera_main(args.url, args.rate_hz)
-    priority = args.realtime_priority or None
+    priority = None if args.streamer_in == "loop" else args.realtime_priority or None
     print(json.dumps(run(
         args.quick, args.switch_interval_ms * 1e-3, args.spin_ms * 1e-3, not args.no_plan, args.planner_in,
         args.streamer_in, priority,

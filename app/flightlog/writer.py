@@ -94,7 +94,7 @@ class FlightLogWriter:
             (self.run_dir / HEADER_NAME).write_text(json.dumps(head, indent=2) + "\n", encoding="utf-8")
             self._file = open(self.run_dir / LOG_NAME, "w", encoding="utf-8", buffering=65536)
         except OSError as err:
-            raise FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}") from None
+            raise self._cannot_write(err) from None
         self.flush_every = max(1, int(flush_every))
         self._lock = threading.Lock()
         self.records = 0
@@ -125,14 +125,14 @@ class FlightLogWriter:
                 if self._since_flush >= self.flush_every:
                     self._flush()
             except OSError as err:
-                raise FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}") from None
+                raise self._cannot_write(err) from None
 
     def flush(self) -> None:
         with self._lock:
             try:
                 self._flush()
             except OSError as err:
-                raise FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}") from None
+                raise self._cannot_write(err) from None
 
     def _flush(self) -> None:
         if not self.closed:
@@ -148,6 +148,9 @@ class FlightLogWriter:
                 finally:
                     self._file.close()
                     self.closed = True
+
+    def _cannot_write(self, err: OSError) -> FlightLogError:
+        return FlightLogError(f"{self.run_dir}: cannot write the flight log: {err.strerror}")
 
     def __enter__(self) -> "FlightLogWriter":
         return self

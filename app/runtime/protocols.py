@@ -8,7 +8,8 @@ z up); NED exists only inside :mod:`app.runtime.vehicle`.
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+import inspect
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,7 +17,20 @@ from numpy.typing import NDArray
 from app.perception.camera import DepthFrame
 from app.state import VehicleState
 
-__all__ = ["SetpointSink", "VehicleLink", "DepthSource", "DepthStats"]
+__all__ = ["SetpointSink", "VehicleLink", "DepthSource", "DepthStats", "sync_method"]
+
+
+def sync_method(obj: Any, name: str) -> Callable[..., Any] | None:
+    """``obj.name`` when it is a plain (not async) callable, else None: an optional capability.
+
+    How the runtime asks a sink or link whether it offers, for example,
+    ``send_setpoint_now`` (callable from any thread), which an async method of the
+    same name would not be.
+    """
+    method = getattr(obj, name, None)
+    if not callable(method) or inspect.iscoroutinefunction(method):
+        return None
+    return method
 
 
 @runtime_checkable

@@ -31,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 from app.errors import SetpointError, VehicleError
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.runtime.geofence import Geofence
-from app.runtime.protocols import SetpointSink
+from app.runtime.protocols import SetpointSink, sync_method
 from app.runtime.realtime import make_realtime
 
 __all__ = [
@@ -336,8 +336,8 @@ class SetpointStreamer:
         self._send: SendFn = send  # type: ignore[assignment]
         self._send_now: Callable[..., None] | None = None
         if in_thread:
-            send_now = getattr(sink, "send_setpoint_now", None)
-            if not callable(send_now) or inspect.iscoroutinefunction(send_now):
+            send_now = sync_method(sink, "send_setpoint_now")
+            if send_now is None:
                 raise SetpointError("a streamer in its own thread needs a sink with a synchronous send_setpoint_now")
             if clock is not time.monotonic:
                 raise SetpointError("a streamer in its own thread keeps time.monotonic deadlines; no other clock")

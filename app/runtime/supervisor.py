@@ -23,7 +23,6 @@ interrupt); never an unhandled exception in the air.
 from __future__ import annotations
 
 import asyncio
-import inspect
 import logging
 import math
 import sys
@@ -55,7 +54,7 @@ from app.missions.base import (
 from app.planning.trajectory import Trajectory, TrajectorySample
 from app.runtime.failsafe import FailsafeAction, FailsafeInputs, FailsafeMonitor, FailsafeTriggered, LoopWatchdog
 from app.runtime.geofence import Geofence
-from app.runtime.protocols import DepthSource, VehicleLink
+from app.runtime.protocols import DepthSource, VehicleLink, sync_method
 from app.runtime.realtime import DEFAULT_PRIORITY
 from app.runtime.streamer import SetpointStreamer, TrajectoryQueue, hold_sample
 from app.runtime.worker import ProcessStepper, Stepper, ThreadStepper
@@ -89,14 +88,6 @@ class FlightLogSink(Protocol):
     def event(self, t_s: float, kind: str, **data: Any) -> None: ...
 
 
-def _sync_method(obj: Any, name: str) -> Callable[..., Any] | None:
-    """``obj.name`` when it is a plain (not async) callable: a capability of the link."""
-    method = getattr(obj, name, None)
-    if not callable(method) or inspect.iscoroutinefunction(method):
-        return None
-    return method
-
-
 class _LoggingSink:
     """The vehicle's setpoint input, with every sent setpoint written to the log."""
 
@@ -105,7 +96,7 @@ class _LoggingSink:
         self._log = flight_log
         self._streamer = streamer
         self._clock = clock
-        send_now = _sync_method(vehicle, "send_setpoint_now")
+        send_now = sync_method(vehicle, "send_setpoint_now")
         if send_now is not None:
             # the vehicle can be fed from the streamer's own thread: so can this sink
             self._send_now = send_now
@@ -232,7 +223,7 @@ class Supervisor:
         sink: Any = vehicle
         if flight_log is not None:
             sink = _LoggingSink(vehicle, flight_log, lambda: self.streamer, clock)
-        in_thread = _sync_method(sink, "send_setpoint_now") is not None and clock is time.monotonic
+        in_thread = sync_method(sink, "send_setpoint_now") is not None and clock is time.monotonic
         self.realtime_priority = realtime_priority if in_thread else None
         self.link_realtime_error: str | None = None
         self.streamer = SetpointStreamer(
@@ -426,7 +417,7 @@ class Supervisor:
 
     def _raise_link(self) -> None:
         """Put the vehicle link's own threads at the streamer's real-time priority."""
-        raise_link = _sync_method(self.vehicle, "make_link_realtime")
+        raise_link = sync_method(self.vehicle, "make_link_realtime")
         if self.realtime_priority is None or raise_link is None:
             return
         self.link_realtime_error = raise_link(self.realtime_priority)

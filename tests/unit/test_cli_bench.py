@@ -71,3 +71,11 @@ def test_the_planner_benchmark_times_escaping_and_free_cycles_of_each_planner() 
         assert math.isfinite(out[key]) and out[key] > 0.0, key
     assert out["plan_cycle_p50_ms"] <= out["plan_cycle_p99_ms"] <= out["plan_cycle_max_ms"]
     assert out["route_direct"] is False  # the blocked scenes' returns are in the way
+
+
+def test_the_stream_benchmark_refuses_a_priority_for_the_event_loop_streamer() -> None:
+    from app.bench.stream import run
+    from app.errors import DepthpilotError
+
+    with pytest.raises(DepthpilotError, match="streamer thread's"):
+        run(quick=True, streamer_in="loop", realtime_priority=10)
