@@ -384,6 +384,32 @@ class PointMemoryConfig(_Model):
     radius_m: PosFloat = 0.25
 
 
+class ViewsConfig(_Model):
+    """Earlier frames kept for what the current one cannot show (:class:`app.perception.collision.View`).
+
+    At cruise the drag tilts the vehicle forward (22 deg at 4 m/s) and the camera,
+    fixed to the body, looks down as much: the start of each rollout leaves the top
+    of the view; in a turn a rollout leaves its side. Such a rollout is OUT_OF_VIEW
+    and is not flown, though a frame a moment earlier showed that space free. With
+    the views on, a frame every ``every_s`` is kept for ``keep_s``, and a sample
+    the current frame cannot show that one of them showed FREE counts FREE (the
+    world taken as static for that long, as the point memory takes it). Off: the
+    thesis's check of the current frame alone.
+    """
+
+    enabled: bool = True
+    keep_s: PosFloat = 3.0  # as long as the point memory keeps its returns
+    # a view every 0.25 s: 12 kept, about 160 MB at 640x360 (every 0.1 s was no better
+    # in lockstep sweeps at 4 m/s)
+    every_s: PosFloat = 0.25
+
+    @model_validator(mode="after")
+    def _spacing(self) -> "ViewsConfig":
+        if self.every_s > self.keep_s:
+            raise ValueError("every_s: must be <= keep_s")
+        return self
+
+
 class RouteConfig(_Model):
     """A map of what the flight has seen and a route over it (:mod:`app.planning.route`).
 
@@ -502,6 +528,7 @@ class PlannerConfig(_Model):
     escape: EscapeConfig = EscapeConfig()
     apf: ApfConfig = ApfConfig()
     point_memory: PointMemoryConfig = PointMemoryConfig()
+    views: ViewsConfig = ViewsConfig()
     route: RouteConfig = RouteConfig()
     arrival: ArrivalConfig = ArrivalConfig()
     goal_tolerance_m: PosFloat = 0.3

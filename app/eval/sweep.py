@@ -81,7 +81,7 @@ def _apf(m: ObstacleFieldMission) -> dict[str, Any]:
 
 def _thesis(m: ObstacleFieldMission) -> dict[str, Any]:
     # the thesis's escape search (4 directions, one plane, closest first), its
-    # collision check of the current frame alone and its GOAL law converging on the
+    # collision check of the current frame alone (no memory, no earlier views) and its GOAL law converging on the
     # goal point, on the mission's other planner settings
     preset = getattr(EscapeConfig, "thesis", None)
     if preset is None:
@@ -90,6 +90,7 @@ def _thesis(m: ObstacleFieldMission) -> dict[str, Any]:
         "kind": PlannerKind.HYBRID,
         "escape": preset(),
         "point_memory": {"enabled": False},
+        "views": {"enabled": False},
         "route": {"enabled": False},
         "arrival": {"at_cruise": False},
     }

@@ -121,6 +121,7 @@ __all__ = [
     "NEAR_NONE",
     "NEAR_SPHERE",
     "PreparedFrame",
+    "View",
     "effective_depth",
     "first_collision",
     "near_field_depth_m",
@@ -730,6 +731,10 @@ class CollisionChecker:
             raise PerceptionError("q_W contains NaN or inf")
         return check_kernel(q, *self.kernel_inputs(frame))
 
+    def view(self, frame: DepthFrame) -> "View":
+        """``frame``, prepared, kept as a :class:`View` for the checks of later frames."""
+        return View(float(frame.stamp_s), self, self.kernel_inputs(frame))
+
     def kernel_inputs(self, frame: DepthFrame) -> tuple[Any, ...]:
         """The arguments after the points of :func:`~app.perception.kernels.check_kernel` for ``frame``.
 
@@ -738,3 +743,36 @@ class CollisionChecker:
         """
         pf = self.prepare(frame)
         return (pf.params, pf.table, pf.row_table, pf.depth_eff_m, self._x_r, self._y_r, self._log2, pf.block_px)
+
+
+@dataclass(frozen=True, eq=False)
+class View:
+    """An earlier frame, prepared, kept for the space it showed free (:meth:`CollisionChecker.view`).
+
+    The world is taken to be static over a view's life, as the point memory takes it
+    (:mod:`app.perception.memory`): space a frame showed FREE, the whole pyramid from
+    its camera to the shield, stays free. A rollout sample the current frame cannot
+    show (OUT_OF_VIEW: above the view of a camera pitched down by the drag at cruise,
+    or beside it in a turn) that an earlier view showed FREE counts FREE
+    (:func:`app.planning.patches.check_rollouts`). A COLLISION in an earlier view
+    proves nothing now (the obstacle between that camera and the sample may have
+    been passed), so a view only ever turns OUT_OF_VIEW into FREE.
+
+    Attributes
+    ----------
+    stamp_s : float
+        The frame's capture time, seconds.
+    checker : CollisionChecker
+        The checker that prepared it; a view is used only with the same one.
+    inputs : tuple
+        Its :meth:`CollisionChecker.kernel_inputs`: about 13 MB at 640x360 (the
+        tables of the reach image), 3.4 MB at 320x180.
+    """
+
+    stamp_s: float
+    checker: CollisionChecker
+    inputs: tuple[Any, ...]
+
+    def check(self, q_W: NDArray[np.float64]) -> NDArray[np.int8]:
+        """P(q) (0 FREE, 1 COLLISION, 2 OUT_OF_VIEW) of each finite row of ``q_W`` (N, 3) in this view."""
+        return check_kernel(q_W, *self.inputs)

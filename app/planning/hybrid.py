@@ -60,6 +60,13 @@ checked at speed. Every rollout is also checked against a short memory of the de
 returns planned with (``planner.point_memory``), for obstacles beside the vehicle
 that have left the camera's view.
 
+Earlier views (an extension, ``planner.views``, off in the thesis preset): a frame
+every ``views.every_s`` is kept for ``views.keep_s``, and a rollout sample the
+current frame cannot show (above the view of a camera the drag pitches down at
+cruise, beside it in a turn) that one of them showed FREE counts FREE
+(:func:`check_rollouts`): such a rollout is flown, or collides where the frame
+shows an obstacle, instead of being discarded as OUT_OF_VIEW.
+
 Route (an extension, ``planner.route``, off in the thesis preset): every return
 near the goal's altitude is kept in a 2-D map for the whole flight
 (:mod:`app.planning.route`). Once the vehicle has been blocked at rest (no admissible
@@ -115,13 +122,14 @@ from app.config import PlannerConfig, ShieldConfig, ShieldFacing
 from app.errors import PlanningError
 from app.frames import rot_z
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
+from app.perception.collision import CollisionChecker, CollisionState, View, near_field_depth_m
 from app.perception.escape import EscapeDirection, EscapeLayout, EscapeResult, pick_free, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
 from app.planning.kernels import trail_pick_kernel
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
+    RolloutCheck,
     RolloutEngine,
     check_rollout,
     check_rollouts,
@@ -309,6 +317,10 @@ class HybridState:
         The last checked patch queued (None after a stop, turn or back-out): while
         it is the queued end, the ESCAPE -> GOAL guard is checked from its samples
         at every frame (:meth:`HybridPlanner._exit_early`).
+    views : tuple of View
+        Frames planned with in the last ``views.keep_s``, one every ``views.every_s``,
+        oldest first (``planner.views``): what they showed FREE counts for samples a
+        later frame cannot show. Empty when off.
     """
 
     mode: Mode
@@ -334,6 +346,7 @@ class HybridState:
     best_route_m: float = math.inf
     route_until_m: float | None = None
     queued: Trajectory | None = None
+    views: tuple[View, ...] = ()
 
 
 _STATE_FIELDS = frozenset(f.name for f in fields(HybridState))
@@ -631,7 +644,7 @@ class HybridPlanner:
             plans.append((Mode.GOAL, aim))
         plans.append((state.mode, state.reference_W))
         rollouts = [self.engine.rollout(_LAW[m], t0, p0, v0, ref, a0_W=a0) for m, ref in plans]
-        verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
+        verdicts = self._check(state, frame, rollouts)
         free = [i for i, v in enumerate(verdicts) if v.state is CollisionState.FREE]
         if free:
             mode, ref = plans[free[0]]
@@ -789,7 +802,7 @@ class HybridPlanner:
         yaw0 = s.yaw_rad if self.yawing and math.isfinite(s.yaw_rad) else self.yaw_rad
         aim = self._near_climb(self._carried(state, s.p_W, self._aim(state)), s.p_W, p_veh_W, yaw_veh_rad)
         rollout = self.engine.rollout(LawMode.GOAL, s.t_s, s.p_W, s.v_W, aim, a0_W=s.a_W)
-        verdict = check_rollouts(self.checker, frame, [rollout], state.seen, state.seen_map)[0]
+        verdict = self._check(state, frame, [rollout])[0]
         if verdict.state is not CollisionState.FREE:
             return None
         events.append(self._switch(now, state, Mode.GOAL, _state_vector(s.p_W, s.v_W), aim))
@@ -907,6 +920,9 @@ class HybridPlanner:
         longer than the best becomes the new best (nothing else would ever count
         as progress after a detour was found).
         """
+        vcfg = self.cfg.views
+        if vcfg.enabled:
+            state = _evolve(state, views=self._views(state.views, frame))
         mcfg, rcfg = self.cfg.point_memory, self.cfg.route
         if not (mcfg.enabled or rcfg.enabled):
             return state, None
@@ -946,6 +962,24 @@ class HybridPlanner:
         elif route.length_m > state.best_route_m:
             state = _evolve(state, best_route_m=route.length_m)
         return state, (RoutePlanned(now, route.aim_W.copy(), route.length_m, route.direct) if moved else None)
+
+    def _views(self, views: tuple[View, ...], frame: DepthFrame) -> tuple[View, ...]:
+        """``views`` younger than ``views.keep_s`` at ``frame``, with ``frame``'s when the newest is ``every_s`` old.
+
+        A frame older than the newest view (a replay started again) starts them afresh.
+        """
+        vcfg = self.cfg.views
+        t = float(frame.stamp_s)
+        if views and t < views[-1].stamp_s:
+            views = ()
+        kept = tuple(v for v in views if t - v.stamp_s <= vcfg.keep_s)
+        if not kept or t - kept[-1].stamp_s >= vcfg.every_s:
+            kept += (self.checker.view(frame),)
+        return kept
+
+    def _check(self, state: HybridState, frame: DepthFrame, rollouts: list[Rollout]) -> list[RolloutCheck]:
+        """:func:`check_rollouts` of ``rollouts`` in ``frame``, with the state's memory, map and earlier views."""
+        return check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map, state.views)
 
     def _ends_queue(self, traj: Trajectory, queue_end: TrajectorySample | None) -> bool:
         """Whether ``queue_end`` is ``traj``'s last sample (nothing was queued after it)."""
@@ -1058,7 +1092,7 @@ class HybridPlanner:
         picked = tries.tolist()
         refs = dict(zip(picked, self._passing_references(pts[tries], p0_W)))
         rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, [refs[k] for k in picked], a0_W=a0_W)
-        verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map)
+        verdicts = self._check(state, frame, rollouts)
         for k, rollout, verdict in zip(picked, rollouts, verdicts):
             if verdict.state is CollisionState.FREE:
                 return result(k), rollout, refs[k]

@@ -437,12 +437,13 @@ _in_i64 = types.Array(int64, 1, "A", readonly=True)
         _in_mat,
         _in_i64,
         types.Array(int64, 1, "C", readonly=True),
+        types.Array(int8, 1, "A", readonly=True),
     ),
     cache=True,
     nogil=True,
     error_model="numpy",
 )
-def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, log2, block_px, fprm, mem_pts, mem_keys, seen_keys):  # type: ignore[no-untyped-def]
+def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, log2, block_px, fprm, mem_pts, mem_keys, seen_keys, states_in):  # type: ignore[no-untyped-def]
     """(per-sample states, per-rollout verdicts) of :func:`app.planning.patches.check_rollouts`, in one pass.
 
     ``p`` (M, 3): the rollouts' samples, consecutive, ``lengths`` of them each. The
@@ -457,15 +458,21 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, lo
     :meth:`app.perception.memory.PointMemory.grid`), lowered to the seen map's
     (``seen_keys``, :meth:`app.planning.route.SeenMap.distance_xy`) in the near
     field and at the start, only up to the sample at which the image decides: a
-    remembered return beyond it cannot change the verdict. The last output is False
-    (and the others empty) when a sample is not finite.
+    remembered return beyond it cannot change the verdict. ``states_in``, when it
+    holds a state per sample, replaces the image's states (the frame's, with what
+    earlier views showed FREE, :func:`app.planning.patches.check_rollouts`); empty,
+    the states are checked. The last output is False (and the others empty) when a
+    sample is not finite.
     """
     m_all = p.shape[0]
     for a in range(m_all):
         if not (math.isfinite(p[a, 0]) and math.isfinite(p[a, 1]) and math.isfinite(p[a, 2])):
             return np.empty(0, dtype=np.int8), np.empty((0, 4), dtype=np.int64), False
     states = np.empty(m_all, dtype=np.int8)
-    check_into(p, prm, table, row_table, depth, x_r, y_r, log2, block_px, states)
+    if states_in.shape[0] > 0:
+        states[:] = states_in
+    else:
+        check_into(p, prm, table, row_table, depth, x_r, y_r, log2, block_px, states)
     near = np.zeros(m_all, dtype=np.int8)
     off = np.empty((m_all, 3))
     off0 = np.empty((m_all, 3))

@@ -35,6 +35,7 @@ would dominate: it is compiled (:mod:`app.planning.kernels`).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 from app.config import LimitsConfig, PlannerConfig, ShieldConfig
 from app.errors import PerceptionError, PlanningError
 from app.perception.camera import CameraModel, DepthFrame
-from app.perception.collision import CollisionChecker, CollisionState
+from app.perception.collision import CollisionChecker, CollisionState, View
 from app.perception.memory import PointMemory
 from app.planning.kernels import (
     F_HALF_PSI,
@@ -259,12 +260,15 @@ class RolloutCheck:
     index : int or None
         That first sample's index in the rollout (None when FREE).
     states : (N + 1,) int8 ndarray
-        Per-sample states as the checker returned them.
+        Per-sample states as the checker returned them (FREE where an earlier view
+        showed a sample the frame could not).
     blind : int
         Number of leading samples in the near field (see :func:`check_rollout`).
     remembered : bool
         The deciding sample is a COLLISION with a remembered return (the point
         memory), not with the current image.
+    recalled : int
+        Samples OUT_OF_VIEW in the frame that an earlier view showed FREE.
     """
 
     state: CollisionState
@@ -272,6 +276,7 @@ class RolloutCheck:
     states: NDArray[np.int8]
     blind: int
     remembered: bool = False
+    recalled: int = 0
 
 
 def check_rollout(
@@ -280,6 +285,7 @@ def check_rollout(
     rollout: Rollout,
     memory: PointMemory | None = None,
     seen_map: SeenMap | None = None,
+    views: Sequence[View] = (),
 ) -> RolloutCheck:
     """Batch collision check of every rollout sample against one depth frame.
 
@@ -314,6 +320,15 @@ def check_rollout(
     cruise altitude since take-off), the near-field samples are also held to the
     memory's rule against its cells, by horizontal distance.
 
+    With earlier ``views`` (:class:`app.perception.collision.View`, the checker's
+    own), a rollout the frame leaves OUT_OF_VIEW is looked at again: each of its
+    samples after the near field that the frame cannot show and a view older than
+    the frame showed FREE (newest first) is FREE, and the rule above decides on
+    those states, the memory's included. So a rollout the drag's pitch or a turn
+    takes out of the frame's view, through space seen free a moment ago, is flown;
+    one that meets what the frame does show is a COLLISION there, and the escape
+    search starts from it.
+
     Parameters
     ----------
     checker : CollisionChecker
@@ -322,8 +337,10 @@ def check_rollout(
     memory : PointMemory, optional
     seen_map : SeenMap, optional
         Used only with a ``memory`` (its radius).
+    views : sequence of View, optional
+        Earlier frames, oldest first; those not older than ``frame`` are not used.
     """
-    return check_rollouts(checker, frame, [rollout], memory, seen_map)[0]
+    return check_rollouts(checker, frame, [rollout], memory, seen_map, views)[0]
 
 
 def check_rollouts(
@@ -332,6 +349,7 @@ def check_rollouts(
     rollouts: list[Rollout],
     memory: PointMemory | None = None,
     seen_map: SeenMap | None = None,
+    views: Sequence[View] = (),
 ) -> list[RolloutCheck]:
     """:func:`check_rollout` for several rollouts with a single batch call of the checker."""
     if not rollouts:
@@ -369,30 +387,97 @@ def check_rollouts(
             fprm[F_USE_SEEN] = 1.0
             fprm[F_SEEN : F_SEEN + 5] = (seen_map.cell_m, seen_map.z_m, seen_map.band_m, SeenMap.KEY_BITS, SeenMap.KEY_OFFSET)
             seen_keys = seen_map.keys
+    inputs = checker.kernel_inputs(frame)
     states_all, verdicts, finite = check_rollouts_kernel(
-        p_all,
-        lengths,
-        *checker.kernel_inputs(frame),
-        fprm,
-        mem_pts,
-        mem_keys,
-        seen_keys,
+        p_all, lengths, *inputs, fprm, mem_pts, mem_keys, seen_keys, _NO_STATES
     )
     if not finite:
         raise PerceptionError("q_W contains NaN or inf")
+    recalled = _recall_views(checker, frame, p_all, lengths, states_all, verdicts, views)
+    if recalled is not None:
+        # the rule again, on the recalled states, for the rollouts whose changed
+        again, counts = recalled
+        starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
+        rows = [np.arange(starts[m], starts[m] + lengths[m]) for m in again]
+        sel = np.concatenate(rows)
+        _, redone, _ = check_rollouts_kernel(
+            p_all[sel], lengths[again], *inputs, fprm, mem_pts, mem_keys, seen_keys, states_all[sel]
+        )
+        verdicts[again] = redone
+    else:
+        counts = None
     out: list[RolloutCheck] = []
     start = 0
-    for (state, index, blind, remembered), n in zip(verdicts.tolist(), lengths.tolist()):
+    for m, ((state, index, blind, remembered), n) in enumerate(zip(verdicts.tolist(), lengths.tolist())):
         states = states_all[start : start + n]
         start += n
-        out.append(RolloutCheck(CollisionState(state), None if index < 0 else index, states, blind, bool(remembered)))
+        out.append(
+            RolloutCheck(
+                CollisionState(state),
+                None if index < 0 else index,
+                states,
+                blind,
+                bool(remembered),
+                0 if counts is None else int(counts[m]),
+            )
+        )
     return out
+
+
+def _recall_views(
+    checker: CollisionChecker,
+    frame: DepthFrame,
+    p_all: NDArray[np.float64],
+    lengths: NDArray[np.int64],
+    states_all: NDArray[np.int8],
+    verdicts: NDArray[np.int64],
+    views: Sequence[View],
+) -> tuple[NDArray[np.intp], NDArray[np.int64]] | None:
+    """What earlier ``views`` showed FREE of the OUT_OF_VIEW rollouts' unseen samples.
+
+    Sets those samples FREE in ``states_all`` (in place) and returns (the rollouts
+    with a sample changed, the count per rollout), or None when nothing changed.
+    """
+    if not views:
+        return None
+    oov = np.flatnonzero((verdicts[:, 0] == int(CollisionState.OUT_OF_VIEW)) & (verdicts[:, 2] < lengths))
+    if not oov.size:
+        return None
+    stamp = float(frame.stamp_s)
+    older = [v for v in reversed(views) if v.stamp_s < stamp]
+    if not older:
+        return None
+    for v in older:
+        if v.checker is not checker:
+            raise PerceptionError("a view is used only with the collision checker that prepared it")
+    starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
+    # each such rollout's samples from its near field's end on that the frame cannot show
+    idx = np.concatenate([np.arange(starts[m] + verdicts[m, 2], starts[m] + lengths[m]) for m in oov])
+    idx = idx[states_all[idx] == int(CollisionState.OUT_OF_VIEW)]
+    q = np.ascontiguousarray(p_all[idx])
+    pending = np.ones(idx.size, dtype=bool)
+    for v in older:  # newest first
+        todo = np.flatnonzero(pending)
+        if not todo.size:
+            break
+        free = todo[v.check(q[todo]) == int(CollisionState.FREE)]
+        pending[free] = False
+    seen = idx[~pending]
+    if not seen.size:
+        return None
+    states_all[seen] = int(CollisionState.FREE)
+    owner = np.searchsorted(starts, seen, side="right") - 1
+    counts = np.bincount(owner, minlength=lengths.shape[0])
+    return np.flatnonzero(counts), counts
 
 
 _NO_POINTS = np.empty((0, 3))
 _NO_KEYS = np.empty(0, dtype=np.int64)
 _NO_POINTS.flags.writeable = False
 _NO_KEYS.flags.writeable = False
+# no states given: the check computes them
+_NO_STATES = np.empty(0, dtype=np.int8)
+_NO_STATES.flags.writeable = False
 # how many times harder than a_max and j_max a stop may brake to end on its path
 STOP_MAX_BOOST = 3.0
 

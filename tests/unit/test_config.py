@@ -43,6 +43,12 @@ def test_camera_default_is_a_90_degree_640x360_stream() -> None:
         ("mission: obstacle_field\nplanner:\n  t_h_s: 1.5\n  foo: 1\n", 4, "planner.foo", "unknown key"),
         ("mission: obstacle_field\ngoal_x_m: -3\n", 2, "goal_x_m", "must be ahead"),
         (
+            "mission: obstacle_field\nplanner:\n  views:\n    keep_s: 1.0\n    every_s: 2.0\n",
+            5,
+            "planner.views.every_s",
+            "must be <= keep_s",
+        ),
+        (
             "mission: obstacle_field\nplanner:\n  limits:\n    v_max_m_s: 8.0\n",
             4,
             "planner.limits.v_max_m_s",

@@ -9,6 +9,7 @@ import pytest
 
 from app.config import (
     ArrivalConfig,
+    ViewsConfig,
     CameraConfig,
     EscapeConfig,
     LimitsConfig,
@@ -948,3 +949,22 @@ def test_a_flight_round_a_box_passes_its_escape_points_sooner_than_stopping_at_t
         return min(np.linalg.norm(v) for t, p, v in flown if x0 < p[0] < x1)
     assert slowest_between(passing, 2.0, 7.0) > 1.0
     assert slowest_between(stopping, 2.0, 7.0) <= PASSING.stop_speed_m_s
+
+
+def test_the_planner_keeps_a_view_every_every_s_for_keep_s_and_starts_afresh_when_time_goes_back() -> None:
+    pl = _planner(CFG.model_copy(update={"views": ViewsConfig(keep_s=1.0, every_s=0.25)}))
+    st = pl.initial_state(_vs(0.0), GOAL)
+    still = _render((0, 0, 1.5))
+
+    def at(t: float) -> DepthFrame:
+        return DepthFrame(still.depth_m, t, still.R_WB, still.p_WB_W, CAMERA)
+
+    for k in range(16):  # frames every 0.1 s
+        st, _, _ = pl.step(st, _vs(0.1 * k), at(0.1 * k), None)
+    assert [round(v.stamp_s, 6) for v in st.views] == [0.6, 0.9, 1.2, 1.5]
+    assert all(v.checker is pl.checker for v in st.views)
+    st, _, _ = pl.step(st, _vs(1.6), at(0.2), None)  # a replay started again
+    assert [v.stamp_s for v in st.views] == [0.2]
+    off = _planner(CFG.model_copy(update={"views": ViewsConfig(enabled=False)}))
+    st_off, _, _ = off.step(off.initial_state(_vs(0.0), GOAL), _vs(0.0), at(0.0), None)
+    assert st_off.views == ()

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from app.config import CameraConfig, LimitsConfig, PlannerConfig, ShieldConfig
-from app.errors import PlanningError
+from app.config import CameraConfig, LimitsConfig, PlannerConfig, ShieldConfig, ShieldFacing
+from app.errors import PerceptionError, PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, near_field_depth_m
 from app.perception.memory import PointMemory
@@ -774,3 +774,76 @@ def test_a_batch_of_rollouts_from_one_start_equals_the_rollouts_one_by_one() -> 
     assert ENGINE.rollouts(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), []) == []
     with pytest.raises(PlanningError, match="reference_W"):
         ENGINE.rollouts(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), [np.array([np.nan, 0.0, 0.0])])
+
+
+# ------------------------------------------------------------------ earlier views
+
+HEADING = ShieldConfig(facing=ShieldFacing.HEADING)
+
+
+def _open_frame(checker: CollisionChecker, yaw: float, p_W, stamp: float, depth_m: float = 11.0) -> DepthFrame:
+    """A level camera at ``p_W`` yawed by ``yaw`` (rad) before a wall ``depth_m`` ahead, at ``stamp``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), depth_m, dtype=np.float32)
+    return DepthFrame(depth, stamp, R, np.asarray(p_W, float), checker.camera)
+
+
+def _sideways():
+    # from hover, straight along +y: out of the view of a camera facing +x
+    return ENGINE.rollout(LawMode.ESCAPE, 0.0, (0.3, 0, 1.5), (0, 0, 0), (0.3, 4, 1.5))
+
+
+def test_a_rollout_out_of_view_through_space_an_earlier_view_showed_free_is_free() -> None:
+    checker = CollisionChecker(CAMERA, HEADING)
+    r = _sideways()
+    now = _open_frame(checker, 0.0, (0, 0, 1.5), 1.0)
+    alone = check_rollout(checker, now, r)
+    assert alone.state is CollisionState.OUT_OF_VIEW and alone.recalled == 0
+    # a second earlier the camera faced +y from behind the start, 11 m of open space ahead
+    before = checker.view(_open_frame(checker, math.pi / 2, (0.3, -1.5, 1.5), 0.0))
+    v = check_rollout(checker, now, r, views=[before])
+    assert v.state is CollisionState.FREE and v.index is None
+    assert v.recalled == int(np.sum(alone.states[alone.blind :] == CollisionState.OUT_OF_VIEW)) > 0
+    assert v.blind == alone.blind and np.all(v.states[v.blind :] == CollisionState.FREE)
+    # the frame's own states are what the view did not change
+    assert np.array_equal(v.states[: v.blind], alone.states[: alone.blind])
+
+
+def test_an_earlier_view_that_did_not_show_the_space_free_changes_nothing() -> None:
+    checker = CollisionChecker(CAMERA, HEADING)
+    r = _sideways()
+    now = _open_frame(checker, 0.0, (0, 0, 1.5), 1.0)
+    # a wall 0.5 m before the camera that faced +y: every sample beyond it is a COLLISION
+    # there, which proves nothing now (the wall may have been passed): still out of view
+    walled = checker.view(_open_frame(checker, math.pi / 2, (0.3, -1.5, 1.5), 0.0, depth_m=0.5))
+    v = check_rollout(checker, now, r, views=[walled])
+    assert v.state is CollisionState.OUT_OF_VIEW and v.recalled == 0
+    # a view the frame is not newer than is not used: the same stamp, or a later one
+    for stamp in (1.0, 2.0):
+        later = checker.view(_open_frame(checker, math.pi / 2, (0.3, -1.5, 1.5), stamp))
+        assert check_rollout(checker, now, r, views=[later]).state is CollisionState.OUT_OF_VIEW
+    # and a view only serves the checker that prepared it
+    other = CollisionChecker(CAMERA, HEADING)
+    foreign = other.view(_open_frame(other, math.pi / 2, (0.3, -1.5, 1.5), 0.0))
+    with pytest.raises(PerceptionError, match="checker that prepared it"):
+        check_rollout(checker, now, r, views=[foreign])
+
+
+def test_the_memory_still_decides_on_a_rollout_an_earlier_view_brought_into_sight() -> None:
+    checker = CollisionChecker(CAMERA, HEADING)
+    r = _sideways()
+    now = _open_frame(checker, 0.0, (0, 0, 1.5), 1.0)
+    before = checker.view(_open_frame(checker, math.pi / 2, (0.3, -1.5, 1.5), 0.0))
+    # a return remembered on the way, 2 m along it: the first sample within the
+    # memory's radius of it is the collision, as for a rollout the frame shows
+    seen = PointMemory().add_returns(np.array([[0.3, 2.0, 1.5]]), 1.0)
+    assert check_rollout(checker, now, r, seen).state is CollisionState.OUT_OF_VIEW  # left the view first
+    v = check_rollout(checker, now, r, seen, views=[before])
+    assert v.state is CollisionState.COLLISION and v.remembered
+    assert v.index == int(np.flatnonzero(np.linalg.norm(r.p_W - [0.3, 2.0, 1.5], axis=1) < seen.radius_m)[0])
+    # in a batch, beside a rollout the frame shows FREE, which the views leave alone
+    ahead = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (1.5, 0, 0), (20, 0, 1.5))
+    both = check_rollouts(checker, now, [ahead, r], seen, views=[before])
+    assert both[0].state is CollisionState.FREE and both[0].recalled == 0
+    assert both[1].state is CollisionState.COLLISION and both[1].index == v.index
