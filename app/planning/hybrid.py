@@ -224,7 +224,11 @@ class TurnInPlace(Event):
 
 @dataclass(frozen=True, eq=False)
 class FaceTurn(TurnInPlace):
-    """An admissible patch from rest would leave sideways, blind: the planner first turns to face it."""
+    """A way on from rest would leave sideways: the planner first turns to face it.
+
+    The way on is an admissible patch, whose first samples would be flown blind, or
+    the active law's rollout that leaves the view.
+    """
 
 
 @dataclass(frozen=True, eq=False)
@@ -665,6 +669,11 @@ class HybridPlanner:
                     found = None
             if hit is None and found is None:
                 events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
+                # from rest, a way on that leaves the view sideways is faced, as a
+                # FREE one is: the next frame shows it
+                faced = self._face(state, now, t0, p0, v0, v_veh, yaw0, rollouts[-1], verdicts[-1].blind, events)
+                if faced is not None:
+                    return faced
                 return self._discarded(state, now, t0, events, out_of_view=True, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
             if hit is not None:
                 index = verdicts[hit].index
