@@ -226,8 +226,9 @@ class TurnInPlace(Event):
 class FaceTurn(TurnInPlace):
     """A way on from rest would leave sideways: the planner first turns to face it.
 
-    The way on is an admissible patch, whose first samples would be flown blind, or
-    the active law's rollout that leaves the view.
+    The way on is an admissible patch, whose first samples would be flown blind, or,
+    blocked at rest by rollouts that only leave the view, the active law's rollout
+    (instead of a back-out).
     """
 
 
@@ -669,12 +670,17 @@ class HybridPlanner:
                     found = None
             if hit is None and found is None:
                 events.append(PatchDiscarded(now, state.mode, DiscardReason.OUT_OF_VIEW))
-                # from rest, a way on that leaves the view sideways is faced, as a
-                # FREE one is: the next frame shows it
-                faced = self._face(state, now, t0, p0, v0, v_veh, yaw0, rollouts[-1], verdicts[-1].blind, events)
-                if faced is not None:
-                    return faced
-                return self._discarded(state, now, t0, events, out_of_view=True, p0_W=p0, v_veh_W=v_veh, yaw0_rad=yaw0)
+                return self._discarded(
+                    state,
+                    now,
+                    t0,
+                    events,
+                    out_of_view=True,
+                    p0_W=p0,
+                    v_veh_W=v_veh,
+                    yaw0_rad=yaw0,
+                    way_on=(v0, rollouts[-1], verdicts[-1].blind),
+                )
             if hit is not None:
                 index = verdicts[hit].index
                 assert index is not None
@@ -1165,6 +1171,7 @@ class HybridPlanner:
         p0_W: NDArray[np.float64] | None = None,
         v_veh_W: NDArray[np.float64] | None = None,
         yaw0_rad: float | None = None,
+        way_on: tuple[NDArray[np.float64], Rollout, int] | None = None,
     ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
         """No admissible rollout.
 
@@ -1180,8 +1187,11 @@ class HybridPlanner:
         ``escape.backout_after_s`` and the vehicle is at rest, yaw-scan or back out
         (:meth:`_scan`, :meth:`_backout`); while a heading of the scan is left, a
         vehicle still creeping is waited for (up to three times as long) before it
-        backs out. Otherwise nothing: the queue flies on, and the streamer brakes to a
-        hold where it runs dry.
+        backs out. When the rollouts only left the view, ``way_on`` (the start's
+        velocity, the active law's rollout and its blind samples) is faced first
+        instead of a back-out, when it leaves sideways (:meth:`_face`): the back-out
+        is for a way blocked, and it leads away from the goal. Otherwise nothing:
+        the queue flies on, and the streamer brakes to a hold where it runs dry.
         """
         tail = state.tail
         state = _evolve(state, tail=None)
@@ -1234,6 +1244,11 @@ class HybridPlanner:
                 # rather than back out (a back-out keeps the heading it starts with,
                 # and from a heading away from the goal every way on leaves the view)
                 return self._stuck_check(state, now, None, events)
+        if resting and way_on is not None and p0_W is not None and v_veh_W is not None and yaw0_rad is not None:
+            v0_W, rollout, blind = way_on
+            faced = self._face(state, now, t0_s, p0_W, v0_W, v_veh_W, yaw0_rad, rollout, blind, events)
+            if faced is not None:
+                return faced
         if resting and ecfg.backout_m > 0.0 and p0_W is not None:
             backed = self._backout(state, now, t0_s, p0_W, events, yaw0_rad)
             if backed is not None:

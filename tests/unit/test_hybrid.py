@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 import numpy as np
@@ -625,8 +624,8 @@ def test_the_thesis_preset_aims_straight_at_the_goal_from_rest() -> None:
 
 def test_when_the_route_engages_the_next_look_is_toward_its_aim() -> None:
     # a yawing planner blocked at rest: the step that engages the route neither scans
-    # nor backs out; the next one finds the route, whose way on leaves the view, and
-    # turns to face it: toward the route's aim, not the goal
+    # nor backs out; the next one finds the route, and its first scan heads toward
+    # the route's aim, not the goal
     pl = _planner(PlannerConfig())
     st = pl.initial_state(_vs(0.0), GOAL)
     frame = _render((0, 0, 1.5), boxes=WIDE)
@@ -638,13 +637,11 @@ def test_when_the_route_engages_the_next_look_is_toward_its_aim() -> None:
     assert not any(isinstance(e, (YawScan, BackedOut)) for e in events)
     st, patch, events = pl.step(st, _vs(t + 0.1), frame, None)
     assert st.route is not None and not st.route.direct
-    assert any(isinstance(e, PatchDiscarded) and e.reason is DiscardReason.OUT_OF_VIEW for e in events)
-    turns = [e for e in events if isinstance(e, (FaceTurn, YawScan))]
-    assert len(turns) == 1 and isinstance(turns[0], FaceTurn) and patch is not None  # the turn in place
+    scans = [e for e in events if isinstance(e, YawScan)]
+    assert len(scans) == 1 and patch is not None  # the turn in place
     d = st.route.aim_W - np.array([0.0, 0.0, 1.5])
     assert d[1] > 1.0  # round the box's end: well off the goal heading (0)
-    # the rollout from rest runs straight at the aim
-    assert turns[0].yaw_to_rad == pytest.approx(np.arctan2(d[1], d[0]), abs=math.radians(2.0))
+    assert scans[0].yaw_to_rad == pytest.approx(np.arctan2(d[1], d[0]), abs=1e-6)
 
 
 @pytest.mark.parametrize("case", ["free", "blocked", "thesis", "other queue"])
