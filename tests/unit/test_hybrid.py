@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -968,3 +969,33 @@ def test_the_planner_keeps_a_view_every_every_s_for_keep_s_and_starts_afresh_whe
     off = _planner(CFG.model_copy(update={"views": ViewsConfig(enabled=False)}))
     st_off, _, _ = off.step(off.initial_state(_vs(0.0), GOAL), _vs(0.0), at(0.0), None)
     assert st_off.views == ()
+
+
+def test_blocked_at_rest_by_rollouts_that_only_leave_the_view_it_faces_the_way_on_instead_of_backing_out() -> None:
+    # at rest facing -y in open space, the goal along +x: every GOAL rollout leaves
+    # the view sideways. Long past the scan's wait, still creeping (so no scan), the
+    # planner turns to face the rollout, not back out along the trail
+    cfg = PlannerConfig(route=NO_ROUTE)
+    pl = _planner(cfg)
+    R = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # yaw -90 deg
+    p, v = np.array([1.0, 0.0, 1.5]), np.array([0.0, -0.1, 0.0])
+    depth = np.full((CAMERA.height_px, CAMERA.width_px), 11.0, dtype=np.float32)
+    frame = DepthFrame(depth, 0.0, R, p, CAMERA)
+    trail = np.array([[1.0, 0.1 * k, 1.5] for k in range(10, -1, -1)])  # came along -y
+    st = pl.initial_state(VehicleState(stamp_s=0.0, p_W=p, R_WB=R), GOAL)
+    wait = 4.0 * cfg.escape.backout_after_s
+    st = replace(st, trail_W=trail, last_ok_s=-wait)
+    vs = VehicleState(stamp_s=0.0, p_W=p, v_W=v, R_WB=R)
+    st2, patch, events = pl.step(st, vs, frame, None)
+    assert any(isinstance(e, PatchDiscarded) and e.reason is DiscardReason.OUT_OF_VIEW for e in events)
+    turns = [e for e in events if isinstance(e, FaceTurn)]
+    assert len(turns) == 1 and patch is not None and not any(isinstance(e, BackedOut) for e in events)
+    assert turns[0].yaw_from_rad == pytest.approx(-math.pi / 2)
+    assert abs(turns[0].yaw_to_rad) < math.radians(20.0)  # toward +x, where the goal lies (the creep bends it)
+    np.testing.assert_allclose(patch.p_W, np.broadcast_to(p, patch.p_W.shape))  # in place
+    # where a collision blocks the way (a wall 0.9 m ahead), it backs out as before
+    pl2 = _planner(cfg)
+    ahead = np.array([[0.1 * k, 0.0, 1.5] for k in range(11)])  # came along +x
+    st = replace(pl2.initial_state(_vs(0.0, p), GOAL), trail_W=ahead, last_ok_s=-wait)
+    _, _, events = pl2.step(st, _vs(0.0, p, (0.1, 0.0, 0.0)), _render(p, wall_x=1.9), None)
+    assert any(isinstance(e, BackedOut) for e in events) and not any(isinstance(e, FaceTurn) for e in events)
