@@ -22,12 +22,17 @@
 # ESCAPE where it passes (escape.pass_carry_m). The goal is
 # reached on or past the plane, at rest: near it the GOAL law aims beyond the plane,
 # so that it is crossed at cruise and stopped on, not crept up to (planner.arrival).
+# Every rollout is checked in the current depth frame, against a 3 s memory of its
+# returns, and, where the frame cannot show a sample (the drag pitches the camera
+# down at cruise, a turn takes a rollout out of its side), in the frames of the last
+# 3 s (planner.views): space one of them showed free counts free.
 # To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
 #                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0,
 #                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0, face_from_rest_deg: 0.0,
 #                      near_climb_deg: 0.0, pass_carry_m: 0.0},
-#            point_memory: {enabled: false}, route: {enabled: false}, arrival: {at_cruise: false}}
+#            point_memory: {enabled: false}, views: {enabled: false}, route: {enabled: false},
+#            arrival: {at_cruise: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml
 #   depthpilot run missions/obstacle_field.yaml
