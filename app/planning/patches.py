@@ -395,11 +395,8 @@ def check_rollouts(
         raise PerceptionError("q_W contains NaN or inf")
     recalled = _recall_views(checker, frame, p_all, lengths, states_all, verdicts, views)
     if recalled is not None:
-        # the rule again, on the recalled states, for the rollouts whose changed
-        again, counts = recalled
-        starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
-        rows = [np.arange(starts[m], starts[m] + lengths[m]) for m in again]
-        sel = np.concatenate(rows)
+        # the rule again, on the recalled states, for the rollouts with a sample recalled
+        again, sel, counts = recalled
         _, redone, _ = check_rollouts_kernel(
             p_all[sel], lengths[again], *inputs, fprm, mem_pts, mem_keys, seen_keys, states_all[sel]
         )
@@ -432,11 +429,12 @@ def _recall_views(
     states_all: NDArray[np.int8],
     verdicts: NDArray[np.int64],
     views: Sequence[View],
-) -> tuple[NDArray[np.intp], NDArray[np.int64]] | None:
+) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.int64]] | None:
     """What earlier ``views`` showed FREE of the OUT_OF_VIEW rollouts' unseen samples.
 
     Sets those samples FREE in ``states_all`` (in place) and returns (the rollouts
-    with a sample changed, the count per rollout), or None when nothing changed.
+    with a sample changed, the indices of all their samples, the count changed per
+    rollout), or None when nothing changed.
     """
     if not views:
         return None
@@ -468,7 +466,8 @@ def _recall_views(
     states_all[seen] = int(CollisionState.FREE)
     owner = np.searchsorted(starts, seen, side="right") - 1
     counts = np.bincount(owner, minlength=lengths.shape[0])
-    return np.flatnonzero(counts), counts
+    again = np.flatnonzero(counts)
+    return again, np.concatenate([np.arange(starts[m], starts[m] + lengths[m]) for m in again]), counts
 
 
 _NO_POINTS = np.empty((0, 3))
