@@ -985,8 +985,11 @@ class HybridPlanner:
         """
         vcfg = self.cfg.views
         t = float(frame.stamp_s)
-        if views and t < views[-1].stamp_s:
-            views = ()
+        if views:
+            if t < views[-1].stamp_s:
+                views = ()
+            elif t - views[0].stamp_s <= vcfg.keep_s and t - views[-1].stamp_s < vcfg.every_s:
+                return views  # (most frames: none expires, none is due)
         kept = tuple(v for v in views if t - v.stamp_s <= vcfg.keep_s)
         if not kept or t - kept[-1].stamp_s >= vcfg.every_s:
             kept += (self.checker.view(frame),)

@@ -436,14 +436,12 @@ def _recall_views(
     with a sample changed, the indices of all their samples, the count changed per
     rollout), or None when nothing changed.
     """
-    if not views:
-        return None
-    oov = np.flatnonzero((verdicts[:, 0] == int(CollisionState.OUT_OF_VIEW)) & (verdicts[:, 2] < lengths))
-    if not oov.size:
-        return None
     stamp = float(frame.stamp_s)
     older = [v for v in reversed(views) if v.stamp_s < stamp]
     if not older:
+        return None
+    oov = np.flatnonzero((verdicts[:, 0] == int(CollisionState.OUT_OF_VIEW)) & (verdicts[:, 2] < lengths))
+    if not oov.size:
         return None
     for v in older:
         if v.checker is not checker:
