@@ -438,14 +438,14 @@ def _recall_views(
     """
     stamp = float(frame.stamp_s)
     older = [v for v in reversed(views) if v.stamp_s < stamp]
+    for v in older:
+        if v.checker is not checker:
+            raise PerceptionError("a view is used only with the collision checker that prepared it")
     if not older:
         return None
     oov = np.flatnonzero((verdicts[:, 0] == int(CollisionState.OUT_OF_VIEW)) & (verdicts[:, 2] < lengths))
     if not oov.size:
         return None
-    for v in older:
-        if v.checker is not checker:
-            raise PerceptionError("a view is used only with the collision checker that prepared it")
     starts = np.concatenate(([0], np.cumsum(lengths)[:-1]))
     # each such rollout's samples from its near field's end on that the frame cannot show
     idx = np.concatenate([np.arange(starts[m] + verdicts[m, 2], starts[m] + lengths[m]) for m in oov])

@@ -828,6 +828,10 @@ def test_an_earlier_view_that_did_not_show_the_space_free_changes_nothing() -> N
     foreign = other.view(_open_frame(other, math.pi / 2, (0.3, -1.5, 1.5), 0.0))
     with pytest.raises(PerceptionError, match="checker that prepared it"):
         check_rollout(checker, now, r, views=[foreign])
+    # ... even for a rollout the frame shows whole
+    ahead = ENGINE.rollout(LawMode.GOAL, 0.0, (0, 0, 1.5), (1.5, 0, 0), (20, 0, 1.5))
+    with pytest.raises(PerceptionError, match="checker that prepared it"):
+        check_rollout(checker, now, ahead, views=[foreign])
 
 
 def test_the_memory_still_decides_on_a_rollout_an_earlier_view_brought_into_sight() -> None:
