@@ -33,7 +33,6 @@ Ties keep the order of the layout: nearer plane first, then distance, then direc
 from __future__ import annotations
 
 import enum
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,8 +41,8 @@ from numpy.typing import ArrayLike, NDArray
 from app.config import EscapeConfig
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
-from app.perception.collision import CollisionChecker, CollisionState, View
-from app.perception.kernels import check_kernel, escape_pick_kernel, margin_kernel, rank_kernel
+from app.perception.collision import CollisionChecker, CollisionState
+from app.perception.kernels import escape_pick_kernel, margin_kernel, rank_kernel
 
 __all__ = ["EscapeDirection", "EscapeLayout", "EscapeResult", "escape_candidates", "free_with_margin", "pick_free", "rank_candidates", "find_escape"]
 
@@ -282,7 +281,6 @@ def pick_free(
     order: NDArray[np.int64],
     cfg: EscapeConfig,
     count: int,
-    views: Sequence[View] = (),
 ) -> tuple[NDArray[np.int64], int]:
     """The first ``count`` candidates in ``order`` that are FREE with their margins, and how many were checked.
 
@@ -290,13 +288,6 @@ def pick_free(
     gives, but a candidate's shield is checked only when the walk along the ranking
     reaches it or a candidate whose margin holds it
     (:func:`app.perception.kernels.escape_pick_kernel`).
-
-    With earlier ``views`` (:class:`app.perception.collision.View`, the checker's
-    own, those older than ``frame``), when fewer than ``count`` are found, every
-    candidate is checked, and one the frame cannot show (OUT_OF_VIEW) that a view
-    showed FREE (newest first) counts FREE, as for a rollout's samples
-    (:func:`app.planning.patches.check_rollouts`); the pick is then made on those
-    states.
 
     Parameters
     ----------
@@ -330,20 +321,4 @@ def pick_free(
     )
     if checked < 0:
         raise PerceptionError(f"order must be a permutation of the {n} candidates")
-    stamp = float(frame.stamp_s)
-    older = [v for v in reversed(views) if v.stamp_s < stamp]
-    for v in older:
-        if v.checker is not checker:
-            raise PerceptionError("a view is used only with the collision checker that prepared it")
-    if picks.shape[0] >= count or not older:
-        return picks, int(checked)
-    states = check_kernel(pts, *checker.kernel_inputs(frame))
-    unseen = np.flatnonzero(states == int(CollisionState.OUT_OF_VIEW))
-    for v in older:  # newest first
-        if not unseen.size:
-            break
-        free = v.check(np.ascontiguousarray(pts[unseen])) == int(CollisionState.FREE)
-        states[unseen[free]] = int(CollisionState.FREE)
-        unseen = unseen[~free]
-    usable = free_with_margin(states, cfg)
-    return rank[usable[rank]][:count], n
+    return picks, int(checked)

@@ -1095,7 +1095,7 @@ class HybridPlanner:
         pts, dirs, dist = self._escape_layout.candidates(q_collision_W)
         memory_W = np.array([m[1] for m in state.memory]).reshape(-1, 3) if state.memory else None
         order = rank_candidates(pts, dist, ecfg, state.goal.p_W[1:], memory_W)
-        tries, checked = pick_free(self.checker, frame, pts, order, ecfg, ecfg.max_rollouts, state.views)
+        tries, checked = pick_free(self.checker, frame, pts, order, ecfg, ecfg.max_rollouts)
         if tries.size == 0:
             return None
 
