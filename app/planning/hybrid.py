@@ -131,7 +131,6 @@ from app.planning.patches import (
     Rollout,
     RolloutCheck,
     RolloutEngine,
-    check_rollout,
     check_rollouts,
     finite3,
     follow_yaw,
@@ -679,7 +678,7 @@ class HybridPlanner:
                     p0_W=p0,
                     v_veh_W=v_veh,
                     yaw0_rad=yaw0,
-                    way_on=(v0, rollouts[-1], verdicts[-1].blind),
+                    way_on=(rollouts[-1], verdicts[-1].blind),
                 )
             if hit is not None:
                 index = verdicts[hit].index
@@ -1174,7 +1173,7 @@ class HybridPlanner:
         p0_W: NDArray[np.float64] | None = None,
         v_veh_W: NDArray[np.float64] | None = None,
         yaw0_rad: float | None = None,
-        way_on: tuple[NDArray[np.float64], Rollout, int] | None = None,
+        way_on: tuple[Rollout, int] | None = None,
     ) -> tuple[HybridState, Trajectory | None, tuple[Event, ...]]:
         """No admissible rollout.
 
@@ -1190,8 +1189,8 @@ class HybridPlanner:
         ``escape.backout_after_s`` and the vehicle is at rest, yaw-scan or back out
         (:meth:`_scan`, :meth:`_backout`); while a heading of the scan is left, a
         vehicle still creeping is waited for (up to three times as long) before it
-        backs out. When the rollouts only left the view, ``way_on`` (the start's
-        velocity, the active law's rollout and its blind samples) is faced first
+        backs out. When the rollouts only left the view, ``way_on`` (the active
+        law's rollout and its blind samples) is faced first
         instead of a back-out, when it leaves sideways (:meth:`_face`): the back-out
         is for a way blocked, and it leads away from the goal. Otherwise nothing:
         the queue flies on, and the streamer brakes to a hold where it runs dry.
@@ -1248,8 +1247,8 @@ class HybridPlanner:
                 # and from a heading away from the goal every way on leaves the view)
                 return self._stuck_check(state, now, None, events)
         if resting and way_on is not None and p0_W is not None and v_veh_W is not None and yaw0_rad is not None:
-            v0_W, rollout, blind = way_on
-            faced = self._face(state, now, t0_s, p0_W, v0_W, v_veh_W, yaw0_rad, rollout, blind, events)
+            rollout, blind = way_on
+            faced = self._face(state, now, t0_s, p0_W, rollout.v_W[0], v_veh_W, yaw0_rad, rollout, blind, events)
             if faced is not None:
                 return faced
         if resting and ecfg.backout_m > 0.0 and p0_W is not None:
