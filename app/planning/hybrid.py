@@ -484,20 +484,28 @@ class HybridPlanner:
         """
         return self._passing_references(np.asarray(point_W, dtype=float).reshape(1, 3), p0_W)[0]
 
-    def _passing_references(self, points_W: NDArray[np.float64], p0_W: NDArray[np.float64]) -> list[NDArray[np.float64]]:
-        """:meth:`_passing_reference` of each of the points (M, 3), in one pass over them (new arrays).
+    def _passing_references(self, points_W: NDArray[np.float64], p0_W: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:meth:`_passing_reference` of each of the points (M, 3), as a new (M, 3) array.
 
         The distance is the square root of the squares summed in order: the floats of
-        numpy's norm of a 3-vector (a test compares them).
+        numpy's norm of a 3-vector (a test compares them). A handful of points a
+        search: plain floats, where each array operation would cost more than the
+        arithmetic.
         """
         carry = self.cfg.escape.pass_carry_m
         out = np.array(points_W, dtype=float)
-        if carry > 0.0:
-            d = out - np.asarray(p0_W, dtype=float)
-            n = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
-            far = n > self.cfg.goal_tolerance_m
-            out[far] += d[far] * (carry / n[far])[:, None]
-        return list(out)
+        if carry <= 0.0:
+            return out
+        x0, y0, z0 = np.asarray(p0_W, dtype=float).tolist()
+        tol = self.cfg.goal_tolerance_m
+        rows = out.tolist()
+        for r in rows:
+            d0, d1, d2 = r[0] - x0, r[1] - y0, r[2] - z0
+            n = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if n > tol:
+                s = carry / n
+                r[0], r[1], r[2] = r[0] + d0 * s, r[1] + d1 * s, r[2] + d2 * s
+        return np.array(rows, dtype=float).reshape(out.shape)
 
     def _escape_point(self, state: HybridState) -> NDArray[np.float64]:
         """The escape point being flown to (the reference itself when none is held), a copy."""
@@ -1106,15 +1114,13 @@ class HybridPlanner:
                 checked=checked,
             )
 
-        picked = tries.tolist()
-        refs = dict(zip(picked, self._passing_references(pts[tries], p0_W)))
-        rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, [refs[k] for k in picked], a0_W=a0_W)
+        refs = self._passing_references(pts[tries], p0_W)
+        rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, list(refs), a0_W=a0_W)
         verdicts = self._check(state, frame, rollouts)
-        for k, rollout, verdict in zip(picked, rollouts, verdicts):
+        for i, (rollout, verdict) in enumerate(zip(rollouts, verdicts)):
             if verdict.state is CollisionState.FREE:
-                return result(k), rollout, refs[k]
-        best = int(tries[0])
-        return result(best), None, refs[best]
+                return result(int(tries[i])), rollout, refs[i].copy()
+        return result(int(tries[0])), None, refs[0].copy()
 
     def _stoppable(self, rollout: Rollout, keep: int) -> int:
         """``keep`` cut back to the last sample from which a stop ends on the rest of the rollout.

@@ -31,6 +31,7 @@ from app.perception.kernels import CHECK_INPUT_TYPES, P_COVER, P_P_WC, P_PSI, P_
 
 __all__ = [
     "rollout_kernel",
+    "rollouts_kernel",
     "follow_yaw_kernel",
     "trail_pick_kernel",
     "rollout_verdicts_kernel",
@@ -48,35 +49,15 @@ _in_vec = types.Array(float64, 1, "A", readonly=True)
 _in_mat = types.Array(float64, 2, "A", readonly=True)
 
 
-@numba.njit(
-    types.Tuple((_vec, _mat, _mat, _mat))(float64, _in_vec, _in_vec, _in_vec, _in_mat, _in_vec, int64, _in_vec),
-    cache=True,
-    nogil=True,
-)
-def rollout_kernel(t0, p0, v0, ref, gains, a0, n, limits):  # type: ignore[no-untyped-def]
-    """(t, P, V, A): times (n + 1,) ``t0 + k T`` and states (n + 1, 3) of the saturated
-    closed loop from (p0, v0) toward ``ref``.
-
-    ``gains`` (2, 3): the per-axis position and velocity gains of the block-diagonal
-    law. ``a0``: the acceleration the start was reached with, NaN where unknown (the
-    first command is then free of the jerk limit). ``limits``: (T, a_max, v_max,
-    v_z_max, j_max, drag, budget, onset), j_max and onset NaN for none, budget inf
-    for none. The loop is the one documented in
-    :meth:`app.planning.patches.RolloutEngine.rollout`. (Few arguments: the call's
-    type dispatch costs about a microsecond an argument.)
-    """
+@numba.njit(cache=True, nogil=True)
+def _rollout_into(p0, v0, ref, gains, a0, n, limits, P, V, A):  # type: ignore[no-untyped-def]
+    """The loop of :func:`rollout_kernel`: the states (n + 1, 3) written into ``P``, ``V``, ``A``."""
     T, a_max, v_max, vz_max, j_max = limits[0], limits[1], limits[2], limits[3], limits[4]
     drag, budget, onset = limits[5], limits[6], limits[7]
     budget2 = budget * budget
     onset_on = onset == onset
     dd_max = onset * T if onset_on else math.inf
     keep = 1.0 - drag * T
-    t = np.empty(n + 1)
-    for k in range(n + 1):
-        t[k] = t0 + T * float(k)
-    P = np.empty((n + 1, 3))
-    V = np.empty((n + 1, 3))
-    A = np.empty((n + 1, 3))
     kpx, kpy, kpz = gains[0, 0], gains[0, 1], gains[0, 2]
     kvx, kvy, kvz = gains[1, 0], gains[1, 1], gains[1, 2]
     rx, ry, rz = ref[0], ref[1], ref[2]
@@ -181,6 +162,57 @@ def rollout_kernel(t0, p0, v0, ref, gains, a0, n, limits):  # type: ignore[no-un
         vx, vy, vz = nvx, nvy, nvz
         P[k + 1, 0], P[k + 1, 1], P[k + 1, 2] = px, py, pz
         V[k + 1, 0], V[k + 1, 1], V[k + 1, 2] = vx, vy, vz
+
+
+@numba.njit(
+    types.Tuple((_vec, _mat, _mat, _mat))(float64, _in_vec, _in_vec, _in_vec, _in_mat, _in_vec, int64, _in_vec),
+    cache=True,
+    nogil=True,
+)
+def rollout_kernel(t0, p0, v0, ref, gains, a0, n, limits):  # type: ignore[no-untyped-def]
+    """(t, P, V, A): times (n + 1,) ``t0 + k T`` and states (n + 1, 3) of the saturated
+    closed loop from (p0, v0) toward ``ref``.
+
+    ``gains`` (2, 3): the per-axis position and velocity gains of the block-diagonal
+    law. ``a0``: the acceleration the start was reached with, NaN where unknown (the
+    first command is then free of the jerk limit). ``limits``: (T, a_max, v_max,
+    v_z_max, j_max, drag, budget, onset), j_max and onset NaN for none, budget inf
+    for none. The loop is the one documented in
+    :meth:`app.planning.patches.RolloutEngine.rollout`. (Few arguments: the call's
+    type dispatch costs about a microsecond an argument.)
+    """
+    t = np.empty(n + 1)
+    for k in range(n + 1):
+        t[k] = t0 + limits[0] * float(k)
+    P = np.empty((n + 1, 3))
+    V = np.empty((n + 1, 3))
+    A = np.empty((n + 1, 3))
+    _rollout_into(p0, v0, ref, gains, a0, n, limits, P, V, A)
+    return t, P, V, A
+
+
+@numba.njit(
+    types.Tuple((_vec, types.Array(float64, 3, "C"), types.Array(float64, 3, "C"), types.Array(float64, 3, "C")))(
+        float64, _in_vec, _in_vec, _in_mat, _in_mat, _in_vec, int64, _in_vec
+    ),
+    cache=True,
+    nogil=True,
+)
+def rollouts_kernel(t0, p0, v0, refs, gains, a0, n, limits):  # type: ignore[no-untyped-def]
+    """:func:`rollout_kernel` toward each row of ``refs`` (M, 3) from the same start, in one call.
+
+    (t, P, V, A): the times (n + 1,), shared, and the states (M, n + 1, 3). Each
+    rollout is :func:`rollout_kernel`'s, float for float.
+    """
+    t = np.empty(n + 1)
+    for k in range(n + 1):
+        t[k] = t0 + limits[0] * float(k)
+    m = refs.shape[0]
+    P = np.empty((m, n + 1, 3))
+    V = np.empty((m, n + 1, 3))
+    A = np.empty((m, n + 1, 3))
+    for i in range(m):
+        _rollout_into(p0, v0, refs[i], gains, a0, n, limits, P[i], V[i], A[i])
     return t, P, V, A
 
 

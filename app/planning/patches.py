@@ -61,6 +61,7 @@ from app.planning.kernels import (
     follow_yaw_kernel,
     polyline_head_kernel,
     rollout_kernel,
+    rollouts_kernel,
     s_curve_kernel,
 )
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
@@ -228,13 +229,16 @@ class RolloutEngine:
         if not math.isfinite(t0_s):
             raise PlanningError(f"t0_s must be finite, got {t0_s!r}")
         a0 = _NO_ACCELERATION if a0_W is None else finite3("a0_W", a0_W)
-        gains, t0, n = self._gains[mode], float(t0_s), self.n_total
-        out = []
-        for r in references_W:
-            ref = finite3("reference_W", r)
-            t, P, V, A = rollout_kernel(t0, p0, v0, ref, gains, a0, n, self._limits)
-            out.append(Rollout(mode=mode, t_s=t, p_W=P, v_W=V, a_W=A, reference_W=ref))
-        return out
+        try:
+            refs = np.array(references_W, dtype=float)
+        except (TypeError, ValueError):  # ragged, or not numbers: finite3 below names the one
+            refs = np.empty(0)
+        if refs.shape != (len(references_W), 3) or not np.isfinite(refs).all():
+            for r in references_W:
+                finite3("reference_W", r)
+        t, P, V, A = rollouts_kernel(float(t0_s), p0, v0, refs, self._gains[mode], a0, self.n_total, self._limits)
+        # one start, one clock: the rollouts share the times (nothing writes a rollout's arrays)
+        return [Rollout(mode, t, P[i], V[i], A[i], refs[i]) for i in range(refs.shape[0])]
 
 
 _NO_ACCELERATION = np.full(3, math.nan)  # the kernel's "unknown" (it never writes its inputs)

@@ -774,6 +774,8 @@ def test_a_batch_of_rollouts_from_one_start_equals_the_rollouts_one_by_one() -> 
     assert ENGINE.rollouts(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), []) == []
     with pytest.raises(PlanningError, match="reference_W"):
         ENGINE.rollouts(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), [np.array([np.nan, 0.0, 0.0])])
+    with pytest.raises(PlanningError, match="reference_W"):
+        ENGINE.rollouts(LawMode.GOAL, 0.0, (0, 0, 1.5), (0, 0, 0), [np.array([3.0, 0.0, 1.5]), np.array([3.0, 0.0])])
 
 
 # ------------------------------------------------------------------ earlier views
