@@ -109,6 +109,7 @@ from app.perception.kernels import (
     P_R_SW,
     P_R_WC,
     P_SIGN,
+    ROW_BLOCK_PX,
     check_kernel,
     cover_extent,
     reach_tables_kernel,
@@ -475,9 +476,12 @@ class PreparedFrame:
     table : (LY, LX, Hb, Wb) float32
         ``table[ky, kx, i, j]``: minimum of ``reach_m`` over blocks
         ``[i, i + 2**ky) x [j, j + 2**kx)``.
-    row_table : (LR, W, H) float32
-        ``row_table[k, j, i]``: minimum of ``reach_m[i, j : j + 2**k]`` (column-major
-        for memory locality of the row queries).
+    row_table : (LR, Wr, H) float32
+        ``row_table[k, c, i]``: minimum of ``reach_m[i]`` over its blocks ``c .. c +
+        2**k - 1`` of ``ROW_BLOCK_PX`` (8) pixels, column-major for memory locality
+        of the row queries (:func:`~app.perception.kernels.row_min` reads the ends
+        short of whole blocks from ``reach_m`` itself). A twelfth of the size of a
+        table over single pixels: 0.8 MB at 640x360.
     params : (N_PARAMS,) float
         The above poses, the shield and the camera packed for the compiled check
         (layout: the ``P_*`` offsets of :mod:`app.perception.kernels`).
@@ -603,7 +607,7 @@ class CollisionChecker:
             bsz,
             int(np.log2(hb)) + 1,
             int(np.log2(wb)) + 1,
-            int(np.log2(w)) + 1,
+            int(np.log2(-(-w // ROW_BLOCK_PX))) + 1,
         )
         sh = self.shield
         params = np.empty(N_PARAMS)
@@ -742,7 +746,7 @@ class CollisionChecker:
         (:func:`app.planning.patches.check_rollouts`).
         """
         pf = self.prepare(frame)
-        return (pf.params, pf.table, pf.row_table, pf.depth_eff_m, self._x_r, self._y_r, self._log2, pf.block_px)
+        return (pf.params, pf.table, pf.row_table, pf.reach_m, pf.depth_eff_m, self._x_r, self._y_r, self._log2, pf.block_px)
 
 
 @dataclass(frozen=True, eq=False)
@@ -765,8 +769,8 @@ class View:
     checker : CollisionChecker
         The checker that prepared it; a view is used only with the same one.
     inputs : tuple
-        Its :meth:`CollisionChecker.kernel_inputs`: about 13 MB at 640x360 (the
-        tables of the reach image), 3.4 MB at 320x180.
+        Its :meth:`CollisionChecker.kernel_inputs`: about 5.9 MB at 640x360 (the
+        reach image, its tables and the depth), 1.2 MB at 320x180.
     """
 
     stamp_s: float

@@ -56,6 +56,8 @@ __all__ = [
     "cell_keys_kernel",
     "nearest_within_kernel",
     "CHECK_INPUT_TYPES",
+    "ROW_BLOCK_PX",
+    "row_min",
     "check_into",
     "check_rows",
     "escape_pick_kernel",
@@ -97,11 +99,12 @@ def _in(dtype: types.Type, ndim: int) -> types.Array:
 
 
 # the types of what follows the points in a call of check_kernel (the prepared
-# frame's parameters, tables and depth, the pixel coordinates, log2, the block side)
+# frame's parameters, tables, reach image and depth, the pixel coordinates, log2, the block side)
 CHECK_INPUT_TYPES = (
     _in(float64, 1),
     _in(float32, 4),
     _in(float32, 3),
+    _in(float32, 2),
     _in(float32, 2),
     _in(float64, 1),
     _in(float64, 1),
@@ -138,8 +141,36 @@ def cover_extent(h, l, psi_x, psi, r):  # type: ignore[no-untyped-def]
     return lo, hi
 
 
+# pixels a block of the row tables (:func:`reach_tables_kernel`, :func:`row_min`)
+ROW_BLOCK_PX = 8
+
+
+@numba.njit(cache=True, nogil=True)
+def row_min(reach, row_table, log2, i, j0, j1):  # type: ignore[no-untyped-def]
+    """Minimum of ``reach[i, j0 : j1 + 1]`` (``j0 <= j1``), from the row tables of :func:`reach_tables_kernel`.
+
+    The ends short of whole blocks of ``ROW_BLOCK_PX`` pixels are read from the row
+    itself (a few contiguous pixels), the whole blocks between them in two look-ups
+    of the sparse table over the row's blocks; an interval within two blocks is
+    read whole.
+    """
+    b0 = j0 // ROW_BLOCK_PX
+    b1 = j1 // ROW_BLOCK_PX
+    m = math.inf
+    if b1 - b0 <= 1:
+        for j in range(j0, j1 + 1):
+            m = min(m, reach[i, j])
+        return m
+    for j in range(j0, (b0 + 1) * ROW_BLOCK_PX):
+        m = min(m, reach[i, j])
+    for j in range(b1 * ROW_BLOCK_PX, j1 + 1):
+        m = min(m, reach[i, j])
+    k = log2[b1 - b0 - 1]
+    return min(m, row_table[k, b0 + 1, i], row_table[k, b1 - (1 << k), i])
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def check_rows(q_W, rows, prm, table, row_table, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
+def check_rows(q_W, rows, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
     """:func:`check_kernel` of the rows ``rows`` of ``q_W`` into the same rows of ``out`` (N,) int8.
 
     For the compiled loops that check points in passes of their own.
@@ -259,14 +290,12 @@ def check_rows(q_W, rows, prm, table, row_table, depth, x_r, y_r, log2, block_px
                 jo0 = w1 + 1 if lo == math.inf else min(max(math.ceil(lo - px_eps), 0), w1 + 1)
                 jo1 = -1 if hi == -math.inf else min(max(math.floor(hi + px_eps), -1), w1)
                 if jo0 <= jo1:
-                    kk = log2[jo1 - jo0 + 1]
-                    mo = min(mo, row_table[kk, jo0, i], row_table[kk, jo1 - (1 << kk) + 1, i])
+                    mo = min(mo, row_min(reach, row_table, log2, i, jo0, jo1))
                 if inner:
                     ji0 = w1 + 1 if lo == math.inf else min(max(math.ceil(lo + px_eps), 0), w1 + 1)
                     ji1 = -1 if hi == -math.inf else min(max(math.floor(hi - px_eps), -1), w1)
                     if ji0 <= ji1:
-                        kk = log2[ji1 - ji0 + 1]
-                        mi = min(mi, row_table[kk, ji0, i], row_table[kk, ji1 - (1 << kk) + 1, i])
+                        mi = min(mi, row_min(reach, row_table, log2, i, ji0, ji1))
                         if mi < thr_lo:
                             break
             if mi < thr_lo:
@@ -297,13 +326,13 @@ def check_rows(q_W, rows, prm, table, row_table, depth, x_r, y_r, log2, block_px
 
 
 @numba.njit(cache=True, nogil=True)
-def check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
+def check_into(q_W, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, out):  # type: ignore[no-untyped-def]
     """:func:`check_kernel` into ``out`` (N,) int8: for the fused loops that call it."""
-    check_rows(q_W, np.arange(q_W.shape[0]), prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
+    check_rows(q_W, np.arange(q_W.shape[0]), prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, out)
 
 
 @numba.njit(int8[::1](_in(float64, 2), *CHECK_INPUT_TYPES), cache=True, nogil=True, error_model="numpy")
-def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  # type: ignore[no-untyped-def]
+def check_kernel(q_W, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px):  # type: ignore[no-untyped-def]
     """P(q) (0 FREE, 1 COLLISION, 2 OUT_OF_VIEW) of each row of ``q_W`` (N, 3) in F_W.
 
     ``prm``: the parameter vector (offsets ``P_*``); ``table``, ``row_table``: the
@@ -312,7 +341,7 @@ def check_kernel(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px):  
     ``log2``: floor(log2(k)) for k >= 1.
     """
     out = np.empty(q_W.shape[0], dtype=np.int8)
-    check_into(q_W, prm, table, row_table, depth, x_r, y_r, log2, block_px, out)
+    check_into(q_W, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, out)
     return out
 
 
@@ -481,7 +510,9 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
     ``reach = float32(d_eff * g)`` with ``g = g_x x_r[j] + (g_y y_r[i] + g_0)``,
     -inf where not g > 0; the 2-D sparse table (ly, lx, Hb, Wb) of its minima over
     ``block_px`` blocks (the border beyond the image +inf) and the column-major row
-    tables (lr, W, H); +inf where a range runs past the end. The same floats as the
+    tables (lr, Wr, H): the minima of each row's runs of ``2**k`` blocks of
+    :data:`ROW_BLOCK_PX` pixels (a row's last block may be short), for
+    :func:`row_min`; +inf where a run passes the row's end. The same floats as the
     array expressions they replace: one product and one rounding a pixel, and minima.
     """
     H, W = d_eff.shape
@@ -496,7 +527,8 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
                 reach[i, j] = -np.inf
     b = block_px
     hb, wb = (H + b - 1) // b, (W + b - 1) // b
-    table = np.full((ly, lx, hb, wb), np.inf, dtype=np.float32)
+    # every entry is written once: a run of blocks that passes the border is +inf
+    table = np.empty((ly, lx, hb, wb), dtype=np.float32)
     for bi in range(hb):
         for bj in range(wb):
             m = np.float32(np.inf)
@@ -510,24 +542,35 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
         for bi in range(hb):
             for bj in range(wb - s):
                 table[0, kx, bi, bj] = min(table[0, kx - 1, bi, bj], table[0, kx - 1, bi, bj + s])
+            for bj in range(max(wb - s, 0), wb):
+                table[0, kx, bi, bj] = np.inf
     for ky in range(1, ly):
         s = 1 << (ky - 1)
         for kx in range(lx):
             for bi in range(hb - s):
                 for bj in range(wb):
                     table[ky, kx, bi, bj] = min(table[ky - 1, kx, bi, bj], table[ky - 1, kx, bi + s, bj])
-    rows = np.empty((lr, W, H), dtype=np.float32)
-    for j in range(W):
-        for i in range(H):
-            rows[0, j, i] = reach[i, j]
+            for bi in range(max(hb - s, 0), hb):
+                for bj in range(wb):
+                    table[ky, kx, bi, bj] = np.inf
+    rb = ROW_BLOCK_PX
+    nb = (W + rb - 1) // rb
+    rows = np.empty((lr, nb, H), dtype=np.float32)
+    for i in range(H):
+        for c in range(nb):
+            m = np.float32(np.inf)
+            for j in range(c * rb, min(c * rb + rb, W)):
+                if reach[i, j] < m:
+                    m = reach[i, j]
+            rows[0, c, i] = m
     for k in range(1, lr):
         s = 1 << (k - 1)
-        for j in range(W - s):
+        for c in range(nb - s):
             for i in range(H):
-                rows[k, j, i] = min(rows[k - 1, j, i], rows[k - 1, j + s, i])
-        for j in range(max(W - s, 0), W):
+                rows[k, c, i] = min(rows[k - 1, c, i], rows[k - 1, c + s, i])
+        for c in range(max(nb - s, 0), nb):
             for i in range(H):
-                rows[k, j, i] = np.inf
+                rows[k, c, i] = np.inf
     return reach, table, rows
 
 
@@ -765,7 +808,7 @@ def margin_kernel(states, planes, steps, dirs, margin_steps, margin_planes):  # 
     error_model="numpy",
 )
 def escape_pick_kernel(
-    pts, order, k_max, planes, steps, dirs, margin_steps, margin_planes, prm, table, row_table, depth, x_r, y_r, log2, block_px
+    pts, order, k_max, planes, steps, dirs, margin_steps, margin_planes, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px
 ):  # type: ignore[no-untyped-def]
     """(the first ``k_max`` candidates in ``order`` FREE with their margins, candidates checked).
 
@@ -816,7 +859,7 @@ def escape_pick_kernel(
                     need[m] = cell
                     m += 1
         if m:
-            check_rows(pts, need[:m], prm, table, row_table, depth, x_r, y_r, log2, block_px, states)
+            check_rows(pts, need[:m], prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, states)
             checked += m
         for a in range(start, stop):
             c = order[a]

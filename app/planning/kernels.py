@@ -475,7 +475,7 @@ _in_i64 = types.Array(int64, 1, "A", readonly=True)
     nogil=True,
     error_model="numpy",
 )
-def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, log2, block_px, fprm, mem_pts, mem_keys, seen_keys, states_in):  # type: ignore[no-untyped-def]
+def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, fprm, mem_pts, mem_keys, seen_keys, states_in):  # type: ignore[no-untyped-def]
     """(per-sample states, per-rollout verdicts) of :func:`app.planning.patches.check_rollouts`, in one pass.
 
     ``p`` (M, 3): the rollouts' samples, consecutive, ``lengths`` of them each. The
@@ -504,7 +504,7 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, depth, x_r, y_r, lo
     if states_in.shape[0] > 0:
         states[:] = states_in
     else:
-        check_into(p, prm, table, row_table, depth, x_r, y_r, log2, block_px, states)
+        check_into(p, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, states)
     near = np.zeros(m_all, dtype=np.int8)
     off = np.empty((m_all, 3))
     off0 = np.empty((m_all, 3))

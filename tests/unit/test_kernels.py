@@ -19,8 +19,10 @@ from app.perception.kernels import (
     escape_pick_kernel,
     memory_add_kernel,
     nearest_within_kernel,
+    ROW_BLOCK_PX,
     rank_kernel,
     reach_tables_kernel,
+    row_min,
 )
 from app.perception.memory import frame_returns
 from app.planning.kernels import (
@@ -102,6 +104,7 @@ _CHECK_INPUTS = (
     np.zeros((1, 1, 1, 1), np.float32),
     np.zeros((1, 1, 1), np.float32),
     np.zeros((1, 1), np.float32),
+    np.zeros((1, 1), np.float32),
     np.zeros(1),
     np.zeros(1),
     np.zeros(2, np.int64),
@@ -156,3 +159,25 @@ def test_a_block_return_is_the_fifth_smallest_of_its_lattice_holes_and_near_pixe
             want.append(sorted(x if x >= 0.1 else np.inf for x in lattice)[4])
     want = np.array(want)
     np.testing.assert_array_equal(dz, want[want <= 4.0])
+
+
+@pytest.mark.parametrize("shape", [(7, 53), (3, 8), (2, 5), (4, 64)])
+def test_a_row_minimum_from_the_row_tables_is_the_minimum_of_the_pixels(shape) -> None:
+    # every interval of a few rows: within a block, across two, across many, and
+    # into a short last block; the tables' floats are the reach image's own
+    h, w = shape
+    rng = np.random.default_rng(w)
+    d = rng.uniform(0.2, 12.0, shape).astype(np.float32)
+    d[rng.random(shape) < 0.2] = np.inf
+    x_r, y_r = rng.normal(0.0, 0.5, w), rng.normal(0.0, 0.5, h)
+    hb, wb = -(-h // 2), -(-w // 2)
+    lr = int(np.log2(-(-w // ROW_BLOCK_PX))) + 1
+    reach, _, rows = reach_tables_kernel(d, x_r, y_r, 0.2, -0.1, 0.05, 2, int(np.log2(hb)) + 1, int(np.log2(wb)) + 1, lr)
+    assert rows.shape == (lr, -(-w // ROW_BLOCK_PX), h)
+    assert np.isneginf(reach).any() and np.isfinite(reach).any()
+    log2 = np.zeros(w + 1, dtype=np.int64)
+    log2[1:] = np.floor(np.log2(np.arange(1, w + 1)))
+    for i in range(h):
+        for j0 in range(w):
+            for j1 in range(j0, w):
+                assert row_min(reach, rows, log2, i, j0, j1) == reach[i, j0 : j1 + 1].min()
