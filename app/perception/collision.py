@@ -112,6 +112,9 @@ from app.perception.kernels import (
     ROW_BLOCK_PX,
     check_kernel,
     cover_extent,
+    depth_policy_kernel,
+    hole_fill_kernel,
+    hole_work_kernel,
     reach_tables_kernel,
 )
 
@@ -195,34 +198,22 @@ def effective_depth(depth_m: NDArray[np.float32], camera: CameraModel, hole_fill
         Depth in metres to compare against shield depths: 0 for obstacles at the lens,
         +inf for rays free up to the trusted range.
     """
-    d = np.asarray(depth_m, dtype=np.float32)
-    with np.errstate(invalid="ignore"):
-        hole = ~(d > 0.0)  # NaN, 0, negative, -inf
-        too_near = d < camera.min_range_m  # False for NaN
-        beyond = d > camera.max_range_m
-    out = d.copy()
-    out[too_near] = 0.0  # obstacle at the lens (includes the holes, overwritten below)
-    out[beyond] = np.inf
-    if hole.any():
-        if hole_fill_px > 0:
-            work = out.copy()
-            work[hole] = np.inf
-            # +inf of free rays must stay distinguishable from "no valid neighbour"
-            far = np.float32(np.finfo(np.float32).max)
-            work[beyond] = far
-            k = 2 * hole_fill_px + 1
-            filled = cv2.erode(
-                work,
-                np.ones((k, k), np.uint8),
-                borderType=cv2.BORDER_CONSTANT,
-                borderValue=float("inf"),
-            )
-            fill = filled[hole]
-            fill[np.isinf(fill)] = 0.0  # no valid neighbour: obstacle at the lens
-            fill[fill == far] = np.inf
-            out[hole] = fill
-        else:
-            out[hole] = 0.0
+    d = np.ascontiguousarray(depth_m, dtype=np.float32)
+    if d.ndim != 2:
+        raise PerceptionError(f"depth image must be 2-D, got shape {d.shape}")
+    out, holes = depth_policy_kernel(d, np.float32(camera.min_range_m), np.float32(camera.max_range_m))
+    if holes and hole_fill_px > 0:
+        # +inf of free rays must stay distinguishable from "no valid neighbour"
+        far = np.float32(np.finfo(np.float32).max)
+        work = hole_work_kernel(d, out, far)
+        k = 2 * hole_fill_px + 1
+        filled = cv2.erode(
+            work,
+            np.ones((k, k), np.uint8),
+            borderType=cv2.BORDER_CONSTANT,
+            borderValue=float("inf"),
+        )
+        hole_fill_kernel(out, work, filled, far)
     return out
 
 

@@ -52,6 +52,9 @@ from numba import float32, float64, int8, int64, types
 __all__ = [
     "check_kernel",
     "reach_tables_kernel",
+    "depth_policy_kernel",
+    "hole_work_kernel",
+    "hole_fill_kernel",
     "block_returns_kernel",
     "cell_keys_kernel",
     "nearest_within_kernel",
@@ -495,6 +498,60 @@ def nearest_within_kernel(q, pts, keys, cell, upper):  # type: ignore[no-untyped
         best = nearest_d2(q[a, 0], q[a, 1], q[a, 2], pts, keys, cell)
         out[a] = math.sqrt(best) if best < upper2 else math.inf
     return out
+
+
+_in_image = types.Array(float32, 2, "C", readonly=True)
+
+
+@numba.njit(types.Tuple((float32[:, ::1], int64))(_in_image, float32, float32), cache=True, nogil=True)
+def depth_policy_kernel(d, min_r, max_r):  # type: ignore[no-untyped-def]
+    """(out, holes) of :func:`app.perception.collision.effective_depth` before its hole filter.
+
+    ``out``: 0 where ``d < min_r``, +inf where ``d > max_r``, ``d`` elsewhere, and 0
+    at the ``holes`` (not ``d > 0``: NaN, 0, negative), which are counted. The
+    comparisons are float32's, as numpy's of a float32 image with a Python float.
+    Written as selects over the flat image, which the compiler vectorises.
+    """
+    out = np.empty(d.shape, dtype=np.float32)
+    fd, fo = d.ravel(), out.ravel()
+    zero, inf = np.float32(0.0), np.float32(np.inf)
+    holes = 0
+    for k in range(fd.shape[0]):
+        v = fd[k]
+        o = zero if v < min_r else v
+        o = inf if v > max_r else o
+        hole = not v > zero
+        fo[k] = zero if hole else o
+        holes += hole
+    return out, holes
+
+
+@numba.njit(float32[:, ::1](_in_image, _in_image, float32), cache=True, nogil=True)
+def hole_work_kernel(d, out, far):  # type: ignore[no-untyped-def]
+    """The image the hole filter erodes: ``out`` with +inf at the holes of ``d`` and ``far`` beyond range."""
+    work = np.empty(d.shape, dtype=np.float32)
+    fd, fo, fw = d.ravel(), out.ravel(), work.ravel()
+    inf = np.float32(np.inf)
+    for k in range(fd.shape[0]):
+        o = fo[k]
+        w = far if o == inf else o
+        fw[k] = w if fd[k] > np.float32(0.0) else inf
+    return work
+
+
+@numba.njit(types.void(float32[:, ::1], _in_image, _in_image, float32), cache=True, nogil=True)
+def hole_fill_kernel(out, work, filled, far):  # type: ignore[no-untyped-def]
+    """Each hole of ``out`` (+inf in ``work``) from the eroded image ``filled``, in place.
+
+    No valid neighbour (+inf) is an obstacle at the lens (0); ``far`` (only rays
+    beyond range around it) is +inf.
+    """
+    fo, fw, ff = out.ravel(), work.ravel(), filled.ravel()
+    zero, inf = np.float32(0.0), np.float32(np.inf)
+    for k in range(fo.shape[0]):
+        f = ff[k]
+        g = zero if f == inf else (inf if f == far else f)
+        fo[k] = g if fw[k] == inf else fo[k]
 
 
 @numba.njit(

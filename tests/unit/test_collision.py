@@ -137,6 +137,53 @@ def test_returns_beyond_the_range_are_free_up_to_it_and_shields_beyond_it_out_of
     assert np.isinf(effective_depth(depth, small_camera, 2)).all()
 
 
+def _policy_by_masks(d: np.ndarray, camera, hole_fill_px: int) -> np.ndarray:
+    """The depth policy in array operations, as the module states it."""
+    import cv2
+
+    with np.errstate(invalid="ignore"):
+        hole, too_near, beyond = ~(d > 0.0), d < camera.min_range_m, d > camera.max_range_m
+    out = d.copy()
+    out[too_near] = 0.0
+    out[beyond] = np.inf
+    if not hole.any():
+        return out
+    if hole_fill_px == 0:
+        out[hole] = 0.0
+        return out
+    far = np.float32(np.finfo(np.float32).max)
+    work = out.copy()
+    work[hole] = np.inf
+    work[beyond] = far
+    k = 2 * hole_fill_px + 1
+    filled = cv2.erode(work, np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=float("inf"))
+    fill = filled[hole]
+    fill[np.isinf(fill)] = 0.0
+    fill[fill == far] = np.inf
+    out[hole] = fill
+    return out
+
+
+@pytest.mark.parametrize("hole_fill_px", [0, 1, 2])
+def test_the_depth_policy_is_the_one_of_the_masks_pixel_for_pixel(small_camera, hole_fill_px) -> None:
+    rng = np.random.default_rng(hole_fill_px)
+    h, w = small_camera.height_px, small_camera.width_px
+    lo, hi = np.float32(small_camera.min_range_m), np.float32(small_camera.max_range_m)
+    # the ranges' edges and their float32 neighbours, holes of every kind, runs of holes
+    edges = [lo, np.nextafter(lo, 0, dtype=np.float32), np.nextafter(lo, 1, dtype=np.float32), hi,
+             np.nextafter(hi, 0, dtype=np.float32), np.nextafter(hi, np.inf, dtype=np.float32)]
+    values = np.array([np.nan, 0.0, -1.0, -np.inf, np.inf, 0.05, 3.0, 30.0, *edges], np.float32)
+    d = rng.uniform(0.0, 14.0, (h, w)).astype(np.float32)
+    pick = rng.random((h, w)) < 0.4
+    d[pick] = rng.choice(values, int(pick.sum()))
+    d[10:20, 30:45] = np.nan
+    got = effective_depth(d, small_camera, hole_fill_px)
+    want = _policy_by_masks(d, small_camera, hole_fill_px)
+    assert got.dtype == np.float32 and got.shape == d.shape
+    np.testing.assert_array_equal(got, want)
+    assert not np.isnan(got).any()
+
+
 def test_hole_fill_zero_treats_every_hole_as_an_obstacle(small_camera) -> None:
     depth = np.full((small_camera.height_px, small_camera.width_px), np.inf, np.float32)
     depth[45, 80] = np.nan

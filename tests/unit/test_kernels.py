@@ -16,7 +16,10 @@ from app.perception.kernels import (
     block_returns_kernel,
     cell_keys_kernel,
     check_kernel,
+    depth_policy_kernel,
     escape_pick_kernel,
+    hole_fill_kernel,
+    hole_work_kernel,
     memory_add_kernel,
     nearest_within_kernel,
     ROW_BLOCK_PX,
@@ -135,6 +138,9 @@ _CHECK_INPUTS = (
             (np.zeros(3, np.int64), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(0), np.array([3]), np.zeros(5)),
         ),
         (check_kernel, (np.zeros((1, 3), np.float32), *_CHECK_INPUTS)),
+        (depth_policy_kernel, (np.zeros((2, 2)), 0.1, 12.0)),
+        (hole_work_kernel, (np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),
+        (hole_fill_kernel, (np.zeros((2, 2), np.float32), np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),
     ],
 )
 def test_kernels_are_compiled_ahead_and_never_compile_for_other_types_in_flight(kernel, args) -> None:
