@@ -574,25 +574,34 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
     """
     H, W = d_eff.shape
     reach = np.empty((H, W), dtype=np.float32)
+    ninf = np.float32(-np.inf)
     for i in range(H):
         gi = g_y * y_r[i] + g_0
         for j in range(W):
             g = g_x * x_r[j] + gi
-            if g > 0.0:
-                reach[i, j] = np.float32(float64(d_eff[i, j]) * g)
-            else:
-                reach[i, j] = -np.inf
+            r = np.float32(float64(d_eff[i, j]) * g)
+            reach[i, j] = r if g > 0.0 else ninf
     b = block_px
     hb, wb = (H + b - 1) // b, (W + b - 1) // b
     # every entry is written once: a run of blocks that passes the border is +inf
     table = np.empty((ly, lx, hb, wb), dtype=np.float32)
+    # a block row's column minima first (a pass along each pixel row, which the
+    # compiler vectorises), then each block's minimum of them
+    col = np.empty(W, dtype=np.float32)
     for bi in range(hb):
+        i0 = bi * b
+        for j in range(W):
+            col[j] = reach[i0, j]
+        for i in range(i0 + 1, min(i0 + b, H)):
+            for j in range(W):
+                v = reach[i, j]
+                col[j] = v if v < col[j] else col[j]
         for bj in range(wb):
-            m = np.float32(np.inf)
-            for i in range(bi * b, min(bi * b + b, H)):
-                for j in range(bj * b, min(bj * b + b, W)):
-                    if reach[i, j] < m:
-                        m = reach[i, j]
+            j0 = bj * b
+            m = col[j0]
+            for j in range(j0 + 1, min(j0 + b, W)):
+                v = col[j]
+                m = v if v < m else m
             table[0, 0, bi, bj] = m
     for kx in range(1, lx):
         s = 1 << (kx - 1)
