@@ -35,6 +35,7 @@ would dominate: it is compiled (:mod:`app.planning.kernels`).
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -360,22 +361,7 @@ def check_rollouts(
         return []
     lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
     p_all = np.concatenate([r.p_W for r in rollouts])
-    pf = checker.prepare(frame)
-    sh = checker.shield
-    fprm = np.zeros(N_F_PARAMS)
-    fprm[F_P_WB : F_P_WB + 3] = frame.p_WB_W
-    fprm[F_NEAR_DEPTH] = pf.near_edges_depth_m
-    a_h, a_v = pf.near_edges_rad
-    fprm[F_NEAR_EDGES : F_NEAR_EDGES + 4] = (math.sin(a_h), math.cos(a_h), math.sin(a_v), math.cos(a_v))
-    # the blind box: within half a shield of where the vehicle was at capture, or of
-    # the rollout's start (the queued end, checked with the patch that ends there),
-    # sideways and vertically, so that a sideways move is never flown blind (the
-    # autopilot lags the plan by tenths of a metre in a turn, which would otherwise
-    # make every rollout from the queued end leave the view); and not behind either:
-    # a rollout along the shield's -x axis (away from where the camera looks, as
-    # after a yaw scan turned it) stays within half a shield sideways of where it
-    # starts, and is blind all the way (:func:`app.planning.kernels.rollout_verdicts_kernel`)
-    fprm[F_HALF_PSI : F_HALF_PSI + 3] = (0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m)
+    fprm = _frame_params(checker, frame).copy()
     mem_pts, mem_keys = _NO_POINTS, _NO_KEYS
     seen_keys = _NO_KEYS
     if memory is not None:
@@ -409,20 +395,57 @@ def check_rollouts(
         counts = None
     out: list[RolloutCheck] = []
     start = 0
-    for m, ((state, index, blind, remembered), n) in enumerate(zip(verdicts.tolist(), lengths.tolist())):
-        states = states_all[start : start + n]
-        start += n
-        out.append(
-            RolloutCheck(
-                CollisionState(state),
-                None if index < 0 else index,
-                states,
-                blind,
-                bool(remembered),
-                0 if counts is None else int(counts[m]),
-            )
+    recalled_each = [0] * len(rollouts) if counts is None else counts.tolist()
+    for (state, index, blind, remembered), n, recalled_m in zip(verdicts.tolist(), lengths.tolist(), recalled_each):
+        # (a few a cycle: built without the frozen dataclass's per-field setattr)
+        check = object.__new__(RolloutCheck)
+        check.__dict__.update(
+            state=_STATES[state],
+            index=None if index < 0 else index,
+            states=states_all[start : start + n],
+            blind=blind,
+            remembered=bool(remembered),
+            recalled=recalled_m,
         )
+        out.append(check)
+        start += n
     return out
+
+
+_STATES = tuple(sorted(CollisionState, key=int))  # by value
+
+
+def _frame_params(checker: CollisionChecker, frame: DepthFrame) -> NDArray[np.float64]:
+    """The frame's part of :func:`check_rollouts_kernel`'s parameter vector (the rest zero), once a prepared frame.
+
+    Read-only; :func:`check_rollouts` fills a copy with the memory's part.
+    """
+    pf = checker.prepare(frame)
+    cached = _FRAME_PARAMS.get(checker)
+    if cached is not None and cached[0] is pf:
+        return cached[1]
+    sh = checker.shield
+    fprm = np.zeros(N_F_PARAMS)
+    fprm[F_P_WB : F_P_WB + 3] = frame.p_WB_W
+    fprm[F_NEAR_DEPTH] = pf.near_edges_depth_m
+    a_h, a_v = pf.near_edges_rad
+    fprm[F_NEAR_EDGES : F_NEAR_EDGES + 4] = (math.sin(a_h), math.cos(a_h), math.sin(a_v), math.cos(a_v))
+    # the blind box: within half a shield of where the vehicle was at capture, or of
+    # the rollout's start (the queued end, checked with the patch that ends there),
+    # sideways and vertically, so that a sideways move is never flown blind (the
+    # autopilot lags the plan by tenths of a metre in a turn, which would otherwise
+    # make every rollout from the queued end leave the view); and not behind either:
+    # a rollout along the shield's -x axis (away from where the camera looks, as
+    # after a yaw scan turned it) stays within half a shield sideways of where it
+    # starts, and is blind all the way (:func:`app.planning.kernels.rollout_verdicts_kernel`)
+    fprm[F_HALF_PSI : F_HALF_PSI + 3] = (0.5 * sh.psi_x_m, 0.5 * sh.psi_y_m, 0.5 * sh.psi_z_m)
+    fprm.flags.writeable = False
+    _FRAME_PARAMS[checker] = (pf, fprm)
+    return fprm
+
+
+# per checker, its last prepared frame's parameters (a checker prepares one frame at a time)
+_FRAME_PARAMS: "weakref.WeakKeyDictionary[CollisionChecker, tuple[object, NDArray[np.float64]]]" = weakref.WeakKeyDictionary()
 
 
 def _recall_views(
