@@ -320,7 +320,7 @@ def test_process_pool_gives_the_records_of_the_in_process_run(tiny, tmp_path):
 
 
 def test_dask_executor_on_a_local_cluster_gives_the_same_records(tiny, tmp_path):
-    distributed = pytest.importorskip("distributed")
+    import distributed  # in the test extra: the scale-out is tested, not skipped
     spec = _spec(tiny, seeds=range(2), planners=("hybrid",))
     run_sweep(spec, tmp_path / "local", workers=1, plots=False)
     with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
