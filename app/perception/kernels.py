@@ -56,6 +56,7 @@ __all__ = [
     "hole_work_kernel",
     "hole_fill_kernel",
     "block_returns_kernel",
+    "block_points_kernel",
     "cell_keys_kernel",
     "nearest_within_kernel",
     "CHECK_INPUT_TYPES",
@@ -431,6 +432,42 @@ def block_returns_kernel(depth, b, h, w, g, first, min_range, max_range, fx, fy,
                 dz[a] = d
                 a += 1
     return rays, dz
+
+
+@numba.njit(
+    types.Tuple((float64[:, ::1], float64[::1]))(
+        _in(float32, 2),
+        int64,
+        int64,
+        int64,
+        int64,
+        int64,
+        float64,
+        float64,
+        float64,
+        float64,
+        float64,
+        float64,
+        _in(float64, 2),
+        _in(float64, 1),
+    ),
+    cache=True,
+    nogil=True,
+)
+def block_points_kernel(depth, b, h, w, g, first, min_range, max_range, fx, fy, cx, cy, R_WC, p_WC):  # type: ignore[no-untyped-def]
+    """:func:`block_returns_kernel`'s returns as points (N, 3) in F_W: ``p_WC + R_WC r`` for each scaled ray r.
+
+    One pass where the product and the sum were two array operations a frame
+    (summed in index order; BLAS may round the last bit otherwise).
+    """
+    rays, dz = block_returns_kernel(depth, b, h, w, g, first, min_range, max_range, fx, fy, cx, cy)
+    n = rays.shape[0]
+    pts = np.empty((n, 3))
+    for a in range(n):
+        x, y, z = rays[a, 0], rays[a, 1], rays[a, 2]
+        for r in range(3):
+            pts[a, r] = p_WC[r] + (R_WC[r, 0] * x + R_WC[r, 1] * y + R_WC[r, 2] * z)
+    return pts, dz
 
 
 _KEY_BITS = 21

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from app.errors import PerceptionError
 from app.perception.camera import DepthFrame
-from app.perception.kernels import block_returns_kernel, cell_keys_kernel, memory_add_kernel, nearest_within_kernel
+from app.perception.kernels import block_points_kernel, cell_keys_kernel, memory_add_kernel, nearest_within_kernel
 
 __all__ = ["PointMemory", "first_intrusion", "frame_returns"]
 
@@ -207,7 +207,8 @@ def frame_returns(
     # the median of a lattice, which no single wild pixel moves and which cuts the
     # stereo noise by about 2.4
     g = max(1, b // 3) if b >= 3 else 0
-    rays, dz = block_returns_kernel(
+    R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
+    return block_points_kernel(
         np.asarray(frame.depth_m, dtype=np.float32),
         b,
         h,
@@ -220,9 +221,9 @@ def frame_returns(
         float(cam.fy_px),
         float(cam.cx_px),
         float(cam.cy_px),
+        np.asarray(R_WC, dtype=np.float64),
+        np.asarray(p_WC_W, dtype=np.float64),
     )
-    R_WC, p_WC_W = cam.camera_pose_W(frame.R_WB, frame.p_WB_W)
-    return np.asarray(p_WC_W + rays @ R_WC.T, dtype=np.float64), dz
 
 
 def first_intrusion(d_m: NDArray[np.float64], radius_m: float) -> int | None:

@@ -125,7 +125,7 @@ from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, View, near_field_depth_m
 from app.perception.escape import EscapeDirection, EscapeLayout, EscapeResult, pick_free, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
-from app.planning.kernels import trail_pick_kernel
+from app.planning.kernels import keep_kernel, trail_pick_kernel
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
@@ -1151,23 +1151,35 @@ class HybridPlanner:
         and after a cut where the rollout passes its escape point (:meth:`_passed`),
         which it does at speed.
         """
-        n_h = self.engine.n_h
-        p, v = rollout.p_W[1 : n_h + 1], rollout.v_W[1 : n_h + 1]
-        slow = np.einsum("ij,ij->i", v, v) <= self.cfg.stop_speed_m_s**2
-        keep = n_h
-        if slow.any():  # (at speed all the way, as most patches are, no guard can fire)
-            if state.mode is Mode.GOAL:
-                there = state.goal.reached(p[:, 0], self.cfg.goal_tolerance_m)
-            else:
-                d = p - state.reference_W
-                there = np.einsum("ij,ij->i", d, d) <= self.cfg.goal_tolerance_m**2
-            hits = np.flatnonzero(slow & there)
-            keep = int(hits[0]) + 1 if hits.size else n_h
-        if state.mode is Mode.ESCAPE:
-            passed = np.flatnonzero(self._passed(state, p[:keep]))
-            if passed.size:
-                return int(passed[0]) + 1, True
-        return keep, keep == n_h
+        escape = state.mode is Mode.ESCAPE
+        e0 = e1 = w0 = w1 = 0.0
+        passing = False
+        if escape and self.cfg.escape.pass_carry_m > 0.0 and state.escape is not None:
+            # :meth:`_passed`'s plane: normal to the line from the escape point on
+            e = state.escape.point_W
+            u = state.reference_W[:2] - e[:2]
+            n = float(np.linalg.norm(u))
+            if n > 0.0:
+                passing = True
+                e0, e1 = float(e[0]), float(e[1])
+                w0, w1 = (u / n).tolist()
+        tol = self.cfg.goal_tolerance_m
+        keep, held = keep_kernel(
+            rollout.p_W,
+            rollout.v_W,
+            self.engine.n_h,
+            self.cfg.stop_speed_m_s**2,
+            escape,
+            state.goal.x_m - tol,
+            np.asarray(state.reference_W, dtype=float),
+            tol**2,
+            passing,
+            e0,
+            e1,
+            w0,
+            w1,
+        )
+        return int(keep), bool(held)
 
     def _discarded(
         self,

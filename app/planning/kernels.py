@@ -34,6 +34,7 @@ __all__ = [
     "rollouts_kernel",
     "follow_yaw_kernel",
     "trail_pick_kernel",
+    "keep_kernel",
     "rollout_verdicts_kernel",
     "s_curve_kernel",
     "seen_distance_kernel",
@@ -233,6 +234,42 @@ def follow_yaw_kernel(v, yaw0, v2_min, step):  # type: ignore[no-untyped-def]
             yaw += max(-step, min(step, d))
         out[k] = yaw
     return out
+
+
+@numba.njit(
+    types.Tuple((int64, numba.boolean))(
+        _in_mat, _in_mat, int64, float64, numba.boolean, float64, _in_vec, float64, numba.boolean, float64, float64, float64, float64
+    ),
+    cache=True,
+    nogil=True,
+)
+def keep_kernel(p, v, n_h, stop2, escape, x_min, ref, tol2, passing, e0, e1, w0, w1):  # type: ignore[no-untyped-def]
+    """(samples to keep, whether the checked tail is held) of :meth:`app.planning.hybrid.HybridPlanner._keep`.
+
+    Over a rollout's samples 1 .. ``n_h`` (``p``, ``v``: all its positions and
+    velocities): T_h, cut at the first sample slower than ``sqrt(stop2)`` where the
+    exit guard holds (GOAL: ``x >= x_min``; ESCAPE: within ``sqrt(tol2)`` of
+    ``ref``), the tail held after a full T_h; in ESCAPE with ``passing``, cut at the
+    first kept sample past the escape point (``(x - e0) w0 + (y - e1) w1 >= 0``,
+    ``w`` the unit direction on), the tail held.
+    """
+    n = min(n_h, p.shape[0] - 1)
+    keep = n
+    for k in range(1, n + 1):
+        if v[k, 0] * v[k, 0] + v[k, 1] * v[k, 1] + v[k, 2] * v[k, 2] <= stop2:
+            if escape:
+                dx, dy, dz = p[k, 0] - ref[0], p[k, 1] - ref[1], p[k, 2] - ref[2]
+                there = dx * dx + dy * dy + dz * dz <= tol2
+            else:
+                there = p[k, 0] >= x_min
+            if there:
+                keep = k
+                break
+    if escape and passing:
+        for k in range(1, keep + 1):
+            if (p[k, 0] - e0) * w0 + (p[k, 1] - e1) * w1 >= 0.0:
+                return k, True
+    return keep, keep == n_h
 
 
 @numba.njit(int64[::1](_in_mat, _in_vec, float64), cache=True, nogil=True)

@@ -13,6 +13,7 @@ from app.config import CameraConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker
 from app.perception.kernels import (
+    block_points_kernel,
     block_returns_kernel,
     cell_keys_kernel,
     check_kernel,
@@ -31,6 +32,7 @@ from app.perception.memory import frame_returns
 from app.planning.kernels import (
     check_rollouts_kernel,
     follow_yaw_kernel,
+    keep_kernel,
     rollout_kernel,
     rollout_verdicts_kernel,
     seen_add_kernel,
@@ -122,6 +124,8 @@ _CHECK_INPUTS = (
         (follow_yaw_kernel, (np.zeros((4, 3), np.float32), 0.0, 0.1, 0.1)),
         (trail_pick_kernel, (np.zeros((4, 3), np.float32), np.zeros(3), 0.01)),
         (block_returns_kernel, (np.zeros((9, 9)), 3, 3, 3, 1, 0, 0.1, 3.0, 1.0, 1.0, 0.0, 0.0)),
+        (keep_kernel, (np.zeros((3, 3), np.float32), np.zeros((3, 3)), 2, 0.01, False, 1.0, np.zeros(3), 0.01, False, 0.0, 0.0, 1.0, 0.0)),
+        (block_points_kernel, (np.zeros((9, 9), np.float32), 3, 3, 3, 1, 0, 0.1, 3.0, 1.0, 1.0, 0.0, 0.0, np.eye(3, dtype=np.float32), np.zeros(3))),
         (cell_keys_kernel, (np.zeros((2, 3), np.float32), 0.25)),
         (reach_tables_kernel, (np.zeros((4, 4)), np.zeros(4), np.zeros(4), 0.0, 0.0, 1.0, 2, 2, 2, 3)),
         (nearest_within_kernel, (np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2), 0.3, 0.25)),
@@ -187,3 +191,49 @@ def test_a_row_minimum_from_the_row_tables_is_the_minimum_of_the_pixels(shape) -
         for j0 in range(w):
             for j1 in range(j0, w):
                 assert row_min(reach, rows, log2, i, j0, j1) == reach[i, j0 : j1 + 1].min()
+
+
+def test_block_points_are_the_block_rays_turned_and_moved_into_the_world() -> None:
+    rng = np.random.default_rng(5)
+    depth = rng.uniform(0.05, 6.0, (36, 64)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.1] = np.nan
+    R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    p = np.array([3.0, -1.0, 1.5])
+    args = (depth, 4, 9, 16, 1, 1, 0.1, 4.0, 40.0, 40.0, 31.5, 17.5)
+    rays, dz = block_returns_kernel(*args)
+    pts, dz2 = block_points_kernel(*args, R, p)
+    assert rays.shape[0] > 20
+    np.testing.assert_array_equal(dz, dz2)
+    np.testing.assert_allclose(pts, p + rays @ R.T, rtol=0.0, atol=1e-12)
+
+
+def _keep_by_arrays(p, v, n_h, stop2, escape, x_min, ref, tol2, passing, e, w):
+    """The rule of keep_kernel in array operations."""
+    q, u = p[1 : n_h + 1], v[1 : n_h + 1]
+    slow = np.einsum("ij,ij->i", u, u) <= stop2
+    there = np.einsum("ij,ij->i", q - ref, q - ref) <= tol2 if escape else q[:, 0] >= x_min
+    hits = np.flatnonzero(slow & there)
+    keep = int(hits[0]) + 1 if hits.size else n_h
+    if escape and passing:
+        past = np.flatnonzero((q[:keep, :2] - e) @ w >= 0.0)
+        if past.size:
+            return int(past[0]) + 1, True
+    return keep, keep == n_h
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_kept_samples_follow_the_guards_and_the_passing_plane(seed) -> None:
+    rng = np.random.default_rng(seed)
+    n, n_h = 96, 50
+    p = np.cumsum(rng.normal(0.0, 0.05, (n, 3)), axis=0)
+    v = rng.normal(0.0, 0.2, (n, 3)) * rng.choice([0.1, 1.0, 5.0], (n, 1))
+    ref = p[rng.integers(1, n_h)] + rng.normal(0.0, 0.05, 3)
+    e = p[rng.integers(0, 10), :2]
+    w = rng.normal(size=2)
+    w /= np.linalg.norm(w)
+    for escape in (False, True):
+        for passing in (False, True):
+            x_min = float(p[rng.integers(1, n), 0])
+            got = keep_kernel(p, v, n_h, 0.05**2 * 25, escape, x_min, ref, 0.1**2, passing, e[0], e[1], w[0], w[1])
+            want = _keep_by_arrays(p, v, n_h, 0.05**2 * 25, escape, x_min, ref, 0.1**2, passing, e, w)
+            assert (int(got[0]), bool(got[1])) == want
