@@ -15,7 +15,7 @@
   escape search's margins, ranking, and walk along the ranking that checks a
   candidate only when it is needed (:mod:`app.perception.escape`).
 
-:func:`check_into`, :func:`check_rows` and :func:`nearest_d2` are the check's and
+:func:`check_into`, :func:`check_rows` and :func:`nearest_d2_near` are the check's and
 the search's loops for other compiled loops to call (the escape walk, the
 planner's fused rollout check :func:`app.planning.kernels.check_rollouts_kernel`).
 
@@ -68,7 +68,7 @@ __all__ = [
     "memory_add_kernel",
     "margin_kernel",
     "rank_kernel",
-    "nearest_d2",
+    "nearest_d2_near",
     "P_R_SW",
     "P_A_CW",
     "P_B_C",
@@ -494,21 +494,36 @@ def cell_keys_kernel(p, cell):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, nogil=True)
-def nearest_d2(qx, qy, qz, pts, keys, cell):  # type: ignore[no-untyped-def]
+def nearest_d2_near(qx, qy, qz, pts, keys, cell, runs):  # type: ignore[no-untyped-def]
     """The squared distance from (qx, qy, qz) to the nearest of ``pts`` in the 27 cubes around its own.
 
-    See :func:`nearest_within_kernel`; +inf when those cubes hold none.
+    See :func:`nearest_within_kernel`; +inf when those cubes hold none. ``runs``
+    (12,) int64, kept between the calls of one path (-1s to start): the
+    cube of the last point and where each of the 9 columns of cubes around it
+    starts in ``keys``. A point in the same cube as the one before (most samples
+    of a rollout, a few centimetres apart, in cubes of a few decimetres) reuses
+    them instead of searching the keys again; the points looked at, and so the
+    distance, are the same.
     """
     cx = int64(math.floor(qx / cell)) + _KEY_OFFSET
     cy = int64(math.floor(qy / cell)) + _KEY_OFFSET
     cz = int64(math.floor(qz / cell)) + _KEY_OFFSET
+    same = runs[0] == cx and runs[1] == cy and runs[2] == cz
+    if not same:
+        runs[0], runs[1], runs[2] = cx, cy, cz
     best = math.inf
+    c = 3
     for dx in range(-1, 2):
         for dy in range(-1, 2):
             # the three cubes stacked along z are consecutive in key order
             column = ((cx + dx) << (2 * _KEY_BITS)) | ((cy + dy) << _KEY_BITS)
             last = column | (cz + 1)
-            i = np.searchsorted(keys, column | (cz - 1))
+            if same:
+                i = runs[c]
+            else:
+                i = np.searchsorted(keys, column | (cz - 1))
+                runs[c] = i
+            c += 1
             while i < keys.shape[0] and keys[i] <= last:
                 ex, ey, ez = pts[i, 0] - qx, pts[i, 1] - qy, pts[i, 2] - qz
                 d2 = ex * ex + ey * ey + ez * ez
@@ -531,8 +546,9 @@ def nearest_within_kernel(q, pts, keys, cell, upper):  # type: ignore[no-untyped
     m = q.shape[0]
     out = np.empty(m)
     upper2 = upper * upper
+    runs = np.full(12, -1, dtype=np.int64)
     for a in range(m):
-        best = nearest_d2(q[a, 0], q[a, 1], q[a, 2], pts, keys, cell)
+        best = nearest_d2_near(q[a, 0], q[a, 1], q[a, 2], pts, keys, cell, runs)
         out[a] = math.sqrt(best) if best < upper2 else math.inf
     return out
 

@@ -27,7 +27,7 @@ import numba
 import numpy as np
 from numba import float64, int8, int64, types
 
-from app.perception.kernels import CHECK_INPUT_TYPES, P_COVER, P_P_WC, P_PSI, P_R_SW, P_R_WC, check_into, nearest_d2
+from app.perception.kernels import CHECK_INPUT_TYPES, P_COVER, P_P_WC, P_PSI, P_R_SW, P_R_WC, check_into, nearest_d2_near
 
 __all__ = [
     "rollout_kernel",
@@ -591,13 +591,15 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, 
     s_cell, z_m, band = fprm[F_SEEN], fprm[F_SEEN + 1], fprm[F_SEEN + 2]
     bits, offset = int64(fprm[F_SEEN + 3]), int64(fprm[F_SEEN + 4])
     start = 0
+    runs = np.empty(12, dtype=np.int64)
     for m in range(lengths.shape[0]):
         n = lengths[m]
         i = n if out[m, 1] < 0 else out[m, 1]
         lim = 0.0
+        runs[:] = -1
         for k in range(i):
             a = start + k
-            best = nearest_d2(p[a, 0], p[a, 1], p[a, 2], mem_pts, mem_keys, cell)
+            best = nearest_d2_near(p[a, 0], p[a, 1], p[a, 2], mem_pts, mem_keys, cell, runs)
             d = math.sqrt(best) if best < r2 else math.inf
             if use_seen and (near[a] != 0 or k == 0):
                 # the near field (and the start, the rule's reference) against
