@@ -65,14 +65,16 @@ The tilted, pixel-varying comparison ``D(r) > z_T(r)`` is rewritten exactly as o
 threshold per shield: the shield is the plane ``x = x_s`` of F_S, and the ray of pixel r
 reaches x ``p_WC_x + D(r) g(r)`` in F_S (``g`` the F_S-x component of the ray), so the
 pixel is clear iff that reach exceeds ``x_s`` (see :class:`PreparedFrame`). Per frame
-(:meth:`CollisionChecker.prepare`, a few ms at 640x360): the reach image, a 2-D sparse
-table of its minima over ``block_px`` blocks and 1-D sparse tables along each row.
+(:meth:`CollisionChecker.prepare`, about 0.6 ms at 640x360): the reach image, a 2-D
+sparse table of its minima over ``block_px`` blocks and 1-D sparse tables over each
+row's blocks of 8 pixels.
 Per shield, in one compiled pass over the N points (:mod:`app.perception.kernels`):
 
 1. an O(1) certificate: FREE when the minimum over the blocks covering the quad's
    bounding box clears the threshold;
 2. the rest row by row, each pixel row of the quad being one interval of pixel centres
-   whose minimum is two look-ups (stopping at the first row that proves COLLISION);
+   whose minimum is two look-ups and the few pixels at its ends short of whole
+   blocks (stopping at the first row that proves COLLISION);
 3. shields within floating-point noise (relative 1e-6) of a tie, or seen by a camera
    looking across world x, pixel by pixel with the reference's own test.
 
@@ -523,7 +525,8 @@ class CollisionChecker:
        ``reach_m`` over the blocks covering the quad's bounding box exceeds the
        shield's threshold;
     2. the rest row by row: each pixel row of the quad is one interval of pixel
-       centres, whose minimum the row tables give in O(1) (O(rows) per shield);
+       centres, whose minimum the row tables and at most 14 pixels at its ends
+       give (O(rows) per shield);
     3. shields within floating-point noise of a tie (relative 1e-6), or seen by a
        camera looking across world x, are tested pixel by pixel like the reference.
     """
