@@ -1002,9 +1002,11 @@ class HybridPlanner:
             kept += (self.checker.view(frame),)
         return kept
 
-    def _check(self, state: HybridState, frame: DepthFrame, rollouts: list[Rollout]) -> list[RolloutCheck]:
+    def _check(
+        self, state: HybridState, frame: DepthFrame, rollouts: list[Rollout], until_free: bool = False
+    ) -> list[RolloutCheck]:
         """:func:`check_rollouts` of ``rollouts`` in ``frame``, with the state's memory, map and earlier views."""
-        return check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map, state.views)
+        return check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map, state.views, until_free)
 
     def _ends_queue(self, traj: Trajectory, queue_end: TrajectorySample | None) -> bool:
         """Whether ``queue_end`` is ``traj``'s last sample (nothing was queued after it)."""
@@ -1116,7 +1118,7 @@ class HybridPlanner:
 
         refs = self._passing_references(pts[tries], p0_W)
         rollouts = self.engine.rollouts(LawMode.ESCAPE, t0_s, p0_W, v0_W, list(refs), a0_W=a0_W)
-        verdicts = self._check(state, frame, rollouts)
+        verdicts = self._check(state, frame, rollouts, until_free=True)  # the first FREE one is flown
         for i, (rollout, verdict) in enumerate(zip(rollouts, verdicts)):
             if verdict.state is CollisionState.FREE:
                 return result(int(tries[i])), rollout, refs[i].copy()

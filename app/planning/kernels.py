@@ -507,12 +507,13 @@ _in_i64 = types.Array(int64, 1, "A", readonly=True)
         _in_i64,
         types.Array(int64, 1, "C", readonly=True),
         types.Array(int8, 1, "A", readonly=True),
+        numba.boolean,
     ),
     cache=True,
     nogil=True,
     error_model="numpy",
 )
-def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, fprm, mem_pts, mem_keys, seen_keys, states_in):  # type: ignore[no-untyped-def]
+def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, fprm, mem_pts, mem_keys, seen_keys, states_in, until_free):  # type: ignore[no-untyped-def]
     """(per-sample states, per-rollout verdicts) of :func:`app.planning.patches.check_rollouts`, in one pass.
 
     ``p`` (M, 3): the rollouts' samples, consecutive, ``lengths`` of them each. The
@@ -530,18 +531,17 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, 
     remembered return beyond it cannot change the verdict. ``states_in``, when it
     holds a state per sample, replaces the image's states (the frame's, with what
     earlier views showed FREE, :func:`app.planning.patches.check_rollouts`); empty,
-    the states are checked. The last output is False (and the others empty) when a
-    sample is not finite.
+    the states are checked. With ``until_free`` the rollouts are decided in order and
+    the first FREE one ends the pass: those after it keep the verdict -1 (not
+    checked) and unchecked states (a caller that takes the first FREE rollout needs
+    no more). The last output is False (and the others empty) when a sample is not
+    finite.
     """
     m_all = p.shape[0]
     for a in range(m_all):
         if not (math.isfinite(p[a, 0]) and math.isfinite(p[a, 1]) and math.isfinite(p[a, 2])):
             return np.empty(0, dtype=np.int8), np.empty((0, 4), dtype=np.int64), False
-    states = np.empty(m_all, dtype=np.int8)
-    if states_in.shape[0] > 0:
-        states[:] = states_in
-    else:
-        check_into(p, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, states)
+    states = np.full(m_all, -1, dtype=np.int8)
     near = np.zeros(m_all, dtype=np.int8)
     off = np.empty((m_all, 3))
     off0 = np.empty((m_all, 3))
@@ -554,20 +554,39 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, 
     sin_v, cos_v = fprm[F_NEAR_EDGES + 2], fprm[F_NEAR_EDGES + 3]
     b0, b1, b2 = fprm[F_P_WB], fprm[F_P_WB + 1], fprm[F_P_WB + 2]
     R = prm[P_R_SW : P_R_SW + 9]
+    r_mem = fprm[F_R_MEM]
+    vprm = np.empty(4)
+    vprm[0], vprm[1], vprm[2], vprm[3] = fprm[F_HALF_PSI], fprm[F_HALF_PSI + 1], fprm[F_HALF_PSI + 2], r_mem
+    use_mem = fprm[F_USE_MEM] > 0.0
+    cell, r2 = fprm[F_MEM_CELL], r_mem * r_mem
+    use_seen = fprm[F_USE_SEEN] > 0.0
+    s_cell, z_m, band = fprm[F_SEEN], fprm[F_SEEN + 1], fprm[F_SEEN + 2]
+    bits, offset = int64(fprm[F_SEEN + 3]), int64(fprm[F_SEEN + 4])
+    no_mem = np.empty(0)
+    runs = np.empty(12, dtype=np.int64)
+    out = np.full((lengths.shape[0], 4), -1, dtype=np.int64)
+    out[:, 2] = 0
+    out[:, 3] = 0
     start = 0
     for m in range(lengths.shape[0]):
+        n = lengths[m]
+        stop = start + n
+        if states_in.shape[0] > 0:
+            states[start:stop] = states_in[start:stop]
+        else:
+            check_into(p[start:stop], prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, states[start:stop])
         s0, s1, s2 = p[start, 0], p[start, 1], p[start, 2]
-        for a in range(start, start + lengths[m]):
+        for a in range(start, stop):
             q0, q1, q2 = p[a, 0], p[a, 1], p[a, 2]
             # into F_S, from the camera
             r0 = q0 * R[0] + q1 * R[1] + q2 * R[2] - o0
             r1 = q0 * R[3] + q1 * R[4] + q2 * R[5] - o1
-            r2 = q0 * R[6] + q1 * R[7] + q2 * R[8] - o2
+            r2_ = q0 * R[6] + q1 * R[7] + q2 * R[8] - o2
             # optical depth of the square's plane
-            z = (r0 * c0 + r1 * c1 + r2 * c2) + psi_x * c0
+            z = (r0 * c0 + r1 * c1 + r2_ * c2) + psi_x * c0
             if z < near_depth:
                 near[a] = 1
-            elif cover > 0.0 and (r0 * sin_h - abs(r1) * cos_h < cover or r0 * sin_v - abs(r2) * cos_v < cover):
+            elif cover > 0.0 and (r0 * sin_h - abs(r1) * cos_h < cover or r0 * sin_v - abs(r2_) * cos_v < cover):
                 near[a] = 2
             d0, d1, d2 = q0 - b0, q1 - b1, q2 - b2
             off[a, 0] = d0 * R[0] + d1 * R[1] + d2 * R[2]
@@ -577,42 +596,32 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, 
             off0[a, 0] = e0 * R[0] + e1 * R[1] + e2 * R[2]
             off0[a, 1] = e0 * R[3] + e1 * R[4] + e2 * R[5]
             off0[a, 2] = e0 * R[6] + e1 * R[7] + e2 * R[8]
-        start += lengths[m]
-    r_mem = fprm[F_R_MEM]
-    vprm = np.empty(4)
-    vprm[0], vprm[1], vprm[2], vprm[3] = fprm[F_HALF_PSI], fprm[F_HALF_PSI + 1], fprm[F_HALF_PSI + 2], r_mem
-    # the image's verdicts first; a remembered return decides only before the image
-    # does, so the memory is searched up to there (the rule of rollout_verdicts)
-    out = rollout_verdicts(states, near, off, off0, np.empty(0), lengths, vprm)
-    if fprm[F_USE_MEM] <= 0.0:
-        return states, out, True
-    cell, r2 = fprm[F_MEM_CELL], r_mem * r_mem
-    use_seen = fprm[F_USE_SEEN] > 0.0
-    s_cell, z_m, band = fprm[F_SEEN], fprm[F_SEEN + 1], fprm[F_SEEN + 2]
-    bits, offset = int64(fprm[F_SEEN + 3]), int64(fprm[F_SEEN + 4])
-    start = 0
-    runs = np.empty(12, dtype=np.int64)
-    for m in range(lengths.shape[0]):
-        n = lengths[m]
-        i = n if out[m, 1] < 0 else out[m, 1]
-        lim = 0.0
-        runs[:] = -1
-        for k in range(i):
-            a = start + k
-            best = nearest_d2_near(p[a, 0], p[a, 1], p[a, 2], mem_pts, mem_keys, cell, runs)
-            d = math.sqrt(best) if best < r2 else math.inf
-            if use_seen and (near[a] != 0 or k == 0):
-                # the near field (and the start, the rule's reference) against
-                # everything seen near the cruise altitude since take-off
-                ds = seen_distance_one(p[a, 0], p[a, 1], p[a, 2], seen_keys, s_cell, z_m, band, r_mem, bits, offset)
-                if ds < d:
-                    d = ds
-            if k == 0:
-                lim = min(r_mem, d)
-            elif d < lim:
-                out[m, 0], out[m, 1], out[m, 3] = 1, k, 1
-                break
-        start += n
+        # the image's verdict first; a remembered return decides only before the
+        # image does, so the memory is searched up to there (the rule of rollout_verdicts)
+        v = rollout_verdicts(states[start:stop], near[start:stop], off[start:stop], off0[start:stop], no_mem, lengths[m : m + 1], vprm)
+        out[m, 0], out[m, 1], out[m, 2], out[m, 3] = v[0, 0], v[0, 1], v[0, 2], v[0, 3]
+        if use_mem:
+            i = n if out[m, 1] < 0 else out[m, 1]
+            lim = 0.0
+            runs[:] = -1
+            for k in range(i):
+                a = start + k
+                best = nearest_d2_near(p[a, 0], p[a, 1], p[a, 2], mem_pts, mem_keys, cell, runs)
+                d = math.sqrt(best) if best < r2 else math.inf
+                if use_seen and (near[a] != 0 or k == 0):
+                    # the near field (and the start, the rule's reference) against
+                    # everything seen near the cruise altitude since take-off
+                    ds = seen_distance_one(p[a, 0], p[a, 1], p[a, 2], seen_keys, s_cell, z_m, band, r_mem, bits, offset)
+                    if ds < d:
+                        d = ds
+                if k == 0:
+                    lim = min(r_mem, d)
+                elif d < lim:
+                    out[m, 0], out[m, 1], out[m, 3] = 1, k, 1
+                    break
+        start = stop
+        if until_free and out[m, 0] == 0:
+            break
     return states, out, True
 
 

@@ -355,8 +355,15 @@ def check_rollouts(
     memory: PointMemory | None = None,
     seen_map: SeenMap | None = None,
     views: Sequence[View] = (),
+    until_free: bool = False,
 ) -> list[RolloutCheck]:
-    """:func:`check_rollout` for several rollouts with a single batch call of the checker."""
+    """:func:`check_rollout` for several rollouts with a single batch call of the checker.
+
+    With ``until_free``, for a caller that flies the first FREE rollout in order:
+    the check stops at the first one the frame shows FREE, and the list ends there
+    (with the earlier views, one before it may still turn FREE; none after it could
+    come first). Otherwise one verdict per rollout.
+    """
     if not rollouts:
         return []
     lengths = np.array([len(r) for r in rollouts], dtype=np.int64)
@@ -379,23 +386,27 @@ def check_rollouts(
             seen_keys = seen_map.keys
     inputs = checker.kernel_inputs(frame)
     states_all, verdicts, finite = check_rollouts_kernel(
-        p_all, lengths, *inputs, fprm, mem_pts, mem_keys, seen_keys, _NO_STATES
+        p_all, lengths, *inputs, fprm, mem_pts, mem_keys, seen_keys, _NO_STATES, until_free
     )
     if not finite:
         raise PerceptionError("q_W contains NaN or inf")
+    if until_free:
+        checked = int(np.count_nonzero(verdicts[:, 0] >= 0))  # (those after the first FREE are -1)
+        lengths, verdicts = lengths[:checked], verdicts[:checked]
+        p_all, states_all = p_all[: int(lengths.sum())], states_all[: int(lengths.sum())]
     recalled = _recall_views(checker, frame, p_all, lengths, states_all, verdicts, views)
     if recalled is not None:
         # the rule again, on the recalled states, for the rollouts with a sample recalled
         again, sel, counts = recalled
         _, redone, _ = check_rollouts_kernel(
-            p_all[sel], lengths[again], *inputs, fprm, mem_pts, mem_keys, seen_keys, states_all[sel]
+            p_all[sel], lengths[again], *inputs, fprm, mem_pts, mem_keys, seen_keys, states_all[sel], False
         )
         verdicts[again] = redone
     else:
         counts = None
     out: list[RolloutCheck] = []
     start = 0
-    recalled_each = [0] * len(rollouts) if counts is None else counts.tolist()
+    recalled_each = [0] * lengths.shape[0] if counts is None else counts.tolist()
     for (state, index, blind, remembered), n, recalled_m in zip(verdicts.tolist(), lengths.tolist(), recalled_each):
         # (a few a cycle: built without the frozen dataclass's per-field setattr)
         check = object.__new__(RolloutCheck)

@@ -135,7 +135,7 @@ _CHECK_INPUTS = (
         (seen_add_kernel, (np.zeros((2, 3)), np.zeros(0), 3.0, np.zeros(2), 0.1, 1.5, 0.4, 31, 1 << 30)),
         (
             check_rollouts_kernel,
-            (np.zeros((1, 3), np.float32), np.array([1]), *_CHECK_INPUTS, np.zeros(20), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8)),
+            (np.zeros((1, 3), np.float32), np.array([1]), *_CHECK_INPUTS, np.zeros(20), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int8), False),
         ),
         (
             rollout_verdicts_kernel,

@@ -853,3 +853,24 @@ def test_the_memory_still_decides_on_a_rollout_an_earlier_view_brought_into_sigh
     both = check_rollouts(checker, now, [ahead, r], seen, views=[before])
     assert both[0].state is CollisionState.FREE and both[0].recalled == 0
     assert both[1].state is CollisionState.COLLISION and both[1].index == v.index
+
+
+def test_a_check_until_free_ends_at_the_first_free_rollout_with_the_full_checks_verdicts() -> None:
+    # toward the wall (COLLISION), up and away from the view (OUT_OF_VIEW), short of
+    # it (FREE), and more after: the list ends at the first FREE one, verdict for
+    # verdict and state for state what the full check says there
+    frame = _wall_frame(2.0)
+    refs = [(6.0, 0.0, 1.5), (0.3, 0.0, 9.0), (1.0, 0.0, 1.5), (6.0, 0.5, 1.5), (1.2, 0.2, 1.5)]
+    rollouts = [ENGINE.rollout(LawMode.ESCAPE, 0.0, (0.0, 0.0, 1.5), (0.5, 0.0, 0.0), ref) for ref in refs]
+    memory = PointMemory(3.0, 0.1, 40, 3.0, 0.3)
+    full = check_rollouts(CHECKER, frame, rollouts, memory)
+    first = next(i for i, v in enumerate(full) if v.state is CollisionState.FREE)
+    assert first == 2 and {v.state for v in full[:first]} == {CollisionState.COLLISION, CollisionState.OUT_OF_VIEW}
+    until = check_rollouts(CHECKER, frame, rollouts, memory, until_free=True)
+    assert len(until) == first + 1
+    for a, b in zip(until, full):
+        assert (a.state, a.index, a.blind, a.remembered, a.recalled) == (b.state, b.index, b.blind, b.remembered, b.recalled)
+        np.testing.assert_array_equal(a.states, b.states)
+    # none FREE: every rollout is checked
+    blocked = [rollouts[0], rollouts[3]]
+    assert [v.state for v in check_rollouts(CHECKER, frame, blocked, until_free=True)] == [v.state for v in check_rollouts(CHECKER, frame, blocked)]
