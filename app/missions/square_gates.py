@@ -11,6 +11,9 @@ uncertainty). For every gate in turn the mission
    (u right = body -y, v down = body -z) to F_W, until the image centre is within
    Delta (``align_tolerance_px``) of the gate's centre on two consecutive frames;
 4. passes straight through along its heading to ``pass_beyond_m`` past the gate.
+   When the pass ends short of the gate's plane (the runtime braked to a hold on
+   stale depth, or the link stalled, and the queued pass was not flown), it is
+   flown again from where the setpoint stands, up to ``PASS_TRIES`` times in all.
 
 A gate counts as passed when telemetry crosses the detected gate plane inside the
 opening (less the body radius). The report carries ``gates_passed`` and
@@ -49,6 +52,7 @@ SETTLE_S = 1.0  # hover at the viewing point before looking
 DETECT_TIMEOUT_S = 6.0  # no detection this long: give up
 ALIGN_TIMEOUT_S = 20.0  # not aligned this long: give up
 ALIGNED_FRAMES = 2  # consecutive frames within Delta
+PASS_TRIES = 3  # passes flown at a gate whose plane the vehicle has not reached
 ALIGN_STEP_S = 0.4  # each P-control command flies this long, then holds
 MAX_ALIGN_SPEED_M_S = 0.5
 
@@ -102,6 +106,7 @@ class SquareGatesState:
     passed: tuple[bool, ...] = ()
     crossing_offsets_m: tuple[float, ...] = ()
     detections: int = 0
+    pass_tries: int = 0  # passes flown at this gate
 
 
 class SquareGates(PhasedMission[SquareGatesState]):
@@ -146,6 +151,7 @@ class SquareGates(PhasedMission[SquareGatesState]):
             gate_center_W=None,
             pass_dir_W=None,
             side_m=-math.inf,
+            pass_tries=0,
         )
         return st, (Queue(move, replace=True), Event("gate", {"gate": k, "step": "to_view", "view_W": target.tolist()}))
 
@@ -231,6 +237,7 @@ class SquareGates(PhasedMission[SquareGatesState]):
             gate_center_W=center_W,
             pass_dir_W=h,
             side_m=float((np.asarray(obs.vehicle.p_W) - center_W) @ h),
+            pass_tries=st.pass_tries + 1,
         )
         return st, (event, Event("gate", {"gate": st.gate, "step": "pass", "target_W": target.tolist()}), Queue(move, replace=True)), Phase.RUNNING, None
 
@@ -250,6 +257,14 @@ class SquareGates(PhasedMission[SquareGatesState]):
         st = replace(st, side_m=side)
         if obs.t_s < st.step_end_s:
             return st, tuple(cmds), Phase.RUNNING, None
+        if len(st.passed) == st.gate and side < 0.0 and st.pass_tries < PASS_TRIES:
+            # short of the plane: the pass was not flown (a hold on stale depth, a
+            # stalled link); fly it again from here, toward the same gate
+            # (from the vehicle: the queued pass's end, where the setpoint would be, was
+            # never reached)
+            again = Event("gate", {"gate": st.gate, "step": "pass_again", "short_m": -side})
+            st, more, phase, result = self._start_pass(replace(st, plan=None), obs, st.gate_center_W, again)
+            return st, tuple(cmds) + more, phase, result
         if len(st.passed) == st.gate:  # never crossed the plane
             st = replace(st, passed=st.passed + (False,), crossing_offsets_m=st.crossing_offsets_m + (math.nan,))
         if st.gate + 1 < len(self.cfg.gates):
@@ -257,7 +272,14 @@ class SquareGates(PhasedMission[SquareGatesState]):
             return st, tuple(cmds) + more, Phase.RUNNING, None
         ok = all(st.passed)
         outcome = Outcome.SUCCESS if ok else Outcome.ERROR
-        return st, tuple(cmds), Phase.RUNNING, self._result(st, outcome, None if ok else "a gate was crossed outside its opening")
+        missed = [k + 1 for k, off in enumerate(st.crossing_offsets_m) if math.isnan(off)]
+        if ok:
+            reason = None
+        elif missed:
+            reason = f"gate {', '.join(map(str, missed))} not crossed after {PASS_TRIES} passes"
+        else:
+            reason = "a gate was crossed outside its opening"
+        return st, tuple(cmds), Phase.RUNNING, self._result(st, outcome, reason)
 
     def _result(self, st: SquareGatesState, outcome: Outcome, reason: str | None) -> RunResult:
         report: dict[str, Any] = {}

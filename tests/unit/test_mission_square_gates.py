@@ -97,3 +97,49 @@ def test_a_gate_that_is_never_seen_ends_the_mission_stuck():
     finish, _, _ = fly(make_mission(cfg), t_max_s=80.0, frame_fn=frame_fn)
     assert finish is not None and finish.outcome is Outcome.STUCK
     assert "not detected" in finish.report["reason"] and finish.report["gates_passed"] == 0
+
+
+def _passing(mission, side_m: float, t_s: float):
+    """The mission in its PASS step at the first gate, the vehicle ``side_m`` from the plane, the pass over."""
+    from app.missions.base import Observation
+    from app.missions.square_gates import GateStep, SquareGatesState
+    from app.state import VehicleState
+
+    g = np.asarray(mission.cfg.gates[0].center_W_m, dtype=float)
+    st = SquareGatesState(step=GateStep.PASS, step_end_s=t_s - 0.1, gate_center_W=g, pass_dir_W=np.array([1.0, 0.0, 0.0]), side_m=side_m, pass_tries=1)
+    vs = VehicleState(stamp_s=t_s, p_W=g + np.array([side_m, 0.0, 0.0]), v_W=np.zeros(3))
+    return st, Observation(t_s, vs)
+
+
+def test_a_pass_that_stops_short_of_the_gate_is_flown_again_then_given_up():
+    # a hold on stale depth replaced the queued pass: the vehicle stands 2 m short
+    from app.missions.base import Queue
+    from app.missions.square_gates import PASS_TRIES
+
+    mission = make_mission(load_mission("missions/square_gates.yaml"))
+    st, obs = _passing(mission, -2.0, 30.0)
+    for k in range(2, PASS_TRIES + 1):
+        st, cmds, _, result = mission._pass(st, obs)
+        assert result is None and st.gate == 0 and st.pass_tries == k and len(st.passed) == 0
+        moves = [c for c in cmds if isinstance(c, Queue)]
+        assert len(moves) == 1
+        start, end = moves[0].trajectory.p_W[0], moves[0].trajectory.p_W[-1]
+        # from where the vehicle stands, through the gate, on past it
+        assert np.linalg.norm(start - obs.vehicle.p_W) < 0.05 and end[0] > st.gate_center_W[0]
+        st = type(st)(**{**st.__dict__, "step_end_s": obs.t_s - 0.1})
+    # the last try ends short too: the gate is missed, the next one is flown to
+    st, cmds, _, result = mission._pass(st, obs)
+    assert result is None and st.gate == 1 and st.passed == (False,) and math.isnan(st.crossing_offsets_m[0])
+
+
+def test_a_missed_gate_is_reported_as_not_crossed():
+    from app.missions.square_gates import PASS_TRIES
+
+    mission = make_mission(load_mission("missions/square_gates.yaml"))
+    n = len(mission.cfg.gates)
+    # the second gate missed, the last one crossed inside at this step
+    st, obs = _passing(mission, 0.5, 60.0)
+    st = type(st)(**{**st.__dict__, "gate": n - 1, "passed": (True,) * (n - 2) + (False,), "crossing_offsets_m": (0.1,) * (n - 2) + (math.nan,), "pass_tries": PASS_TRIES, "side_m": -0.5})
+    st, _, _, result = mission._pass(st, obs)
+    assert result is not None and result.outcome is Outcome.ERROR
+    assert result.report["reason"] == f"gate {n - 1} not crossed after {PASS_TRIES} passes"
