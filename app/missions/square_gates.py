@@ -13,7 +13,7 @@ uncertainty). For every gate in turn the mission
 4. passes straight through along its heading to ``pass_beyond_m`` past the gate.
    When the pass ends short of the gate's plane (the runtime braked to a hold on
    stale depth, or the link stalled, and the queued pass was not flown), it is
-   flown again from where the setpoint stands, up to ``PASS_TRIES`` times in all.
+   flown again from where the vehicle stands, up to ``PASS_TRIES`` times in all.
 
 A gate counts as passed when telemetry crosses the detected gate plane inside the
 opening (less the body radius). The report carries ``gates_passed`` and
