@@ -462,15 +462,26 @@ class HybridPlanner:
         Past: across the vertical plane through the escape point normal to the
         horizontal line from it to the carried reference (:meth:`_passing_reference`).
         """
-        out = np.zeros(p_W.shape[0], dtype=bool)
+        plane = self._passing_plane(state)
+        if plane is None:
+            return np.zeros(p_W.shape[0], dtype=bool)
+        e, w = plane
+        return (p_W[:, :2] - e) @ w >= 0.0
+
+    def _passing_plane(self, state: HybridState) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """(escape point, unit horizontal direction on from it) of :meth:`_passed`'s plane, or None.
+
+        None when no escape point is being passed: passing off, none held, or the
+        reference not carried (it began within goal_tolerance_m: the thesis's guard).
+        """
         if self.cfg.escape.pass_carry_m <= 0.0 or state.escape is None:
-            return out
+            return None
         e = state.escape.point_W
         u = state.reference_W[:2] - e[:2]
         n = float(np.linalg.norm(u))
         if n <= 0.0:
-            return out  # not carried (it began within goal_tolerance_m): the thesis's guard
-        return (p_W[:, :2] - e[:2]) @ (u / n) >= 0.0
+            return None
+        return e[:2], u / n
 
     def _passing_reference(self, point_W: NDArray[np.float64], p0_W: NDArray[np.float64]) -> NDArray[np.float64]:
         """The ESCAPE law's reference for the escape point ``point_W``, from the rollout start ``p0_W``.
@@ -1154,17 +1165,8 @@ class HybridPlanner:
         which it does at speed.
         """
         escape = state.mode is Mode.ESCAPE
-        e0 = e1 = w0 = w1 = 0.0
-        passing = False
-        if escape and self.cfg.escape.pass_carry_m > 0.0 and state.escape is not None:
-            # :meth:`_passed`'s plane: normal to the line from the escape point on
-            e = state.escape.point_W
-            u = state.reference_W[:2] - e[:2]
-            n = float(np.linalg.norm(u))
-            if n > 0.0:
-                passing = True
-                e0, e1 = float(e[0]), float(e[1])
-                w0, w1 = (u / n).tolist()
+        plane = self._passing_plane(state) if escape else None
+        (e0, e1), (w0, w1) = ((0.0, 0.0), (0.0, 0.0)) if plane is None else (plane[0].tolist(), plane[1].tolist())
         tol = self.cfg.goal_tolerance_m
         keep, held = keep_kernel(
             rollout.p_W,
@@ -1175,7 +1177,7 @@ class HybridPlanner:
             state.goal.x_m - tol,
             np.asarray(state.reference_W, dtype=float),
             tol**2,
-            passing,
+            plane is not None,
             e0,
             e1,
             w0,
