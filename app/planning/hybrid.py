@@ -125,7 +125,7 @@ from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker, CollisionState, View, near_field_depth_m
 from app.perception.escape import EscapeDirection, EscapeLayout, EscapeResult, pick_free, rank_candidates
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
-from app.planning.kernels import keep_kernel, trail_pick_kernel
+from app.planning.kernels import keep_kernel, stoppable_kernel, trail_pick_kernel
 from app.planning.lqr import LawMode, design
 from app.planning.patches import (
     Rollout,
@@ -136,7 +136,7 @@ from app.planning.patches import (
     follow_yaw,
     retrace,
     stop_along,
-    stop_fits,
+    stop_limits,
     stop_reach,
     turn_in_place,
     untangle,
@@ -405,6 +405,7 @@ class HybridPlanner:
         self.cfg = cfg
         self.design = design(cfg)
         self.engine = RolloutEngine(cfg, self.design)
+        self._stop_limits = stop_limits(cfg.limits)  # the hardest stop a kept patch must leave room for
         ecfg = cfg.escape
         self.yawing = ecfg.yaw_follow_speed_m_s > 0.0 or ecfg.yaw_scan_deg > 0.0
         if self.yawing and shield.facing is not ShieldFacing.HEADING:
@@ -1145,17 +1146,12 @@ class HybridPlanner:
         what was checked. When no sample qualifies (a rollout slowing into its
         reference on a short path), the whole ``keep`` stays.
         """
-        lim = self.cfg.limits
-        if stop_fits(rollout, lim, keep):
-            return keep
-        lo, hi, best = 1, keep - 1, keep
-        while lo <= hi:  # the stop grows and the rest shrinks along the rollout
-            mid = (lo + hi) // 2
-            if stop_fits(rollout, lim, mid):
-                best, lo = mid, mid + 1
-            else:
-                hi = mid - 1
-        return best
+        if not 1 <= keep < len(rollout):
+            raise PlanningError(f"stop: keep {keep} outside the rollout (1..{len(rollout) - 1})")
+        T = float(rollout.t_s[1] - rollout.t_s[0])
+        # one compiled call: the test at keep, then a bisection (the stop grows and
+        # the rest shrinks along the rollout), each test stop_fits's
+        return int(stoppable_kernel(rollout.p_W, rollout.v_W, rollout.a_W, keep, T, *self._stop_limits))
 
     def _keep(self, state: HybridState, rollout: Rollout) -> tuple[int, bool]:
         """(samples of the rollout to keep, whether its checked tail is held for a stop).

@@ -39,6 +39,7 @@ __all__ = [
     "s_curve_kernel",
     "seen_distance_kernel",
     "polyline_head_kernel",
+    "stoppable_kernel",
     "check_rollouts_kernel",
     "seen_add_kernel",
 ]
@@ -461,17 +462,13 @@ def seen_distance_kernel(q, keys, cell, z_m, band, upper, bits, offset):  # type
     return out
 
 
-@numba.njit(types.Tuple((_vec, float64))(_in_mat), cache=True, nogil=True)
-def polyline_head_kernel(P):  # type: ignore[no-untyped-def]
-    """(unit direction of the first segment longer than 1e-9 m, total length of those segments) of ``P`` (N, 3).
-
-    The direction is NaN when there is no such segment. The lengths are summed in
-    order, as :func:`app.planning.patches._polyline`'s cumulative sum does.
-    """
+@numba.njit(cache=True, nogil=True, inline="always")
+def _polyline_head(P, start):  # type: ignore[no-untyped-def]
+    """:func:`polyline_head_kernel` of ``P[start:]``."""
     u = np.full(3, np.nan)
     total = 0.0
     found = False
-    for k in range(P.shape[0] - 1):
+    for k in range(start, P.shape[0] - 1):
         dx, dy, dz = P[k + 1, 0] - P[k, 0], P[k + 1, 1] - P[k, 1], P[k + 1, 2] - P[k, 2]
         length = math.sqrt(dx * dx + dy * dy + dz * dz)
         if length > 1e-9:
@@ -480,6 +477,62 @@ def polyline_head_kernel(P):  # type: ignore[no-untyped-def]
                 found = True
             total += length
     return u, total
+
+
+@numba.njit(types.Tuple((_vec, float64))(_in_mat), cache=True, nogil=True)
+def polyline_head_kernel(P):  # type: ignore[no-untyped-def]
+    """(unit direction of the first segment longer than 1e-9 m, total length of those segments) of ``P`` (N, 3).
+
+    The direction is NaN when there is no such segment. The lengths are summed in
+    order, as :func:`app.planning.patches._polyline`'s cumulative sum does.
+    """
+    return _polyline_head(P, 0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _stop_fits_at(P, V, A, i, T, a_lim, j, drag, onset):  # type: ignore[no-untyped-def]
+    """Whether the S-curve stop from sample ``i`` (its velocity and acceleration along the path) ends on ``P[i:]``.
+
+    :func:`app.planning.patches.stop_fits` with the stop's limits given: from the
+    last sample, only at rest.
+    """
+    n = P.shape[0]
+    if i == n - 1:
+        return not (V[i, 0] != 0.0 or V[i, 1] != 0.0 or V[i, 2] != 0.0)
+    u, length = _polyline_head(P, i)
+    if not math.isfinite(u[0]):
+        return True  # a path that does not move: nothing to stop along
+    v0 = (V[i, 0] * u[0] + V[i, 1] * u[1]) + V[i, 2] * u[2]
+    a0 = (A[i, 0] * u[0] + A[i, 1] * u[1]) + A[i, 2] * u[2]
+    ss, _, _ = s_curve_kernel(max(0.0, v0), a0, T, a_lim, j, drag, onset)
+    return (ss[-1] if ss.shape[0] else 0.0) <= length
+
+
+@numba.njit(
+    int64(_in_mat, _in_mat, _in_mat, int64, float64, float64, float64, float64, float64),
+    cache=True,
+    nogil=True,
+)
+def stoppable_kernel(P, V, A, keep, T, a_lim, j, drag, onset):  # type: ignore[no-untyped-def]
+    """:meth:`app.planning.hybrid.HybridPlanner._stoppable`: ``keep`` cut back to the last sample a stop fits from.
+
+    ``P``, ``V``, ``A`` (N, 3): a rollout's positions, velocities and accelerations;
+    the stop is :func:`app.planning.patches.stop_fits`'s, with its boosted
+    deceleration ``a_lim``, ramp ``j``, the ``drag`` and the ``onset`` (``j`` and
+    ``onset`` may be inf). ``keep`` itself when the stop fits from it; else the
+    largest sample in 1 .. keep - 1 it fits from, found by bisection (the stop
+    grows and the rest shrinks along the rollout); ``keep`` when none does.
+    """
+    if _stop_fits_at(P, V, A, keep, T, a_lim, j, drag, onset):
+        return keep
+    lo, hi, best = 1, keep - 1, keep
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        if _stop_fits_at(P, V, A, mid, T, a_lim, j, drag, onset):
+            best, lo = mid, mid + 1
+        else:
+            hi = mid - 1
+    return best
 
 
 # layout of the parameter vector of :func:`check_rollouts_kernel`

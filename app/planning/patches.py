@@ -80,6 +80,7 @@ __all__ = [
     "retrace",
     "stop_along",
     "stop_fits",
+    "stop_limits",
     "stop_reach",
     "turn_in_place",
     "untangle",
@@ -823,10 +824,16 @@ def stop_reach(
     if start == len(path) - 1:
         return (math.inf if bool(np.any(path.v_W[start])) else 0.0), 0.0
     T = float(path.t_s[1] - path.t_s[0])
+    a_lim, j_lim, drag, onset = stop_limits(limits, max_boost)
+    return _stop_reach(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j_lim, drag, onset)
+
+
+def stop_limits(limits: LimitsConfig, max_boost: float = STOP_MAX_BOOST) -> tuple[float, float, float, float]:
+    """(deceleration, ramp, drag, onset) of the stop :func:`stop_fits` asks about; ramp and onset inf when unlimited."""
     j = math.inf if limits.j_max_m_s3 is None else float(limits.j_max_m_s3)
     onset = math.inf if limits.onset_jerk_m_s3 is None else float(limits.onset_jerk_m_s3)
     a_lim, j_lim = _boosted(limits.a_max_m_s2, j, max_boost, limits.thrust_budget_m_s2())
-    return _stop_reach(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j_lim, limits.drag_per_s, onset)
+    return a_lim, j_lim, float(limits.drag_per_s), onset
 
 
 def _boosted(a_max: float, j: float, boost: float, budget: float) -> tuple[float, float]:

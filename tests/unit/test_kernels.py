@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.config import CameraConfig, PlannerConfig, ShieldConfig
+from app.config import CameraConfig, LimitsConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker
 from app.perception.kernels import (
@@ -36,10 +36,11 @@ from app.planning.kernels import (
     rollout_kernel,
     rollout_verdicts_kernel,
     seen_add_kernel,
+    stoppable_kernel,
     trail_pick_kernel,
 )
 from app.planning.lqr import LawMode, design
-from app.planning.patches import RolloutEngine, follow_yaw
+from app.planning.patches import RolloutEngine, follow_yaw, stop_fits, stop_limits
 
 CAMERA = CameraModel.from_config(CameraConfig(width_px=160, height_px=90))
 
@@ -142,6 +143,7 @@ _CHECK_INPUTS = (
             (np.zeros(3, np.int64), np.zeros(3), np.zeros((3, 3)), np.zeros((3, 3)), np.zeros(0), np.array([3]), np.zeros(5)),
         ),
         (check_kernel, (np.zeros((1, 3), np.float32), *_CHECK_INPUTS)),
+        (stoppable_kernel, (np.zeros((3, 3), np.float32), np.zeros((3, 3)), np.zeros((3, 3)), 1, 0.02, 1.0, 1.0, 1.0, 1.0)),
         (depth_policy_kernel, (np.zeros((2, 2)), 0.1, 12.0)),
         (hole_work_kernel, (np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),
         (hole_fill_kernel, (np.zeros((2, 2), np.float32), np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),
@@ -237,3 +239,39 @@ def test_the_kept_samples_follow_the_guards_and_the_passing_plane(seed) -> None:
             got = keep_kernel(p, v, n_h, 0.05**2 * 25, escape, x_min, ref, 0.1**2, passing, e[0], e[1], w[0], w[1])
             want = _keep_by_arrays(p, v, n_h, 0.05**2 * 25, escape, x_min, ref, 0.1**2, passing, e, w)
             assert (int(got[0]), bool(got[1])) == want
+
+
+def _stoppable_by_stop_fits(rollout, limits, keep) -> int:
+    """The cut of :meth:`HybridPlanner._stoppable` as it was written over :func:`stop_fits`."""
+    if stop_fits(rollout, limits, keep):
+        return keep
+    lo, hi, best = 1, keep - 1, keep
+    while lo <= hi:
+        mid = (lo + hi) // 2
+        if stop_fits(rollout, limits, mid):
+            best, lo = mid, mid + 1
+        else:
+            hi = mid - 1
+    return best
+
+
+@pytest.mark.parametrize("limits", [LimitsConfig(), LimitsConfig(v_max_m_s=5.0, a_max_m_s2=5.0), LimitsConfig(j_max_m_s3=None, onset_jerk_m_s3=None, tilt_max_deg=None)])
+def test_the_stoppable_cut_is_the_bisection_over_stop_fits(limits) -> None:
+    # rollouts of both laws from starts at speed and accelerating, toward references
+    # near and far: the compiled cut equals the bisection over stop_fits at every keep
+    cfg = PlannerConfig(limits=limits)
+    engine = RolloutEngine(cfg, design(cfg))
+    rng = np.random.default_rng(7)
+    T = cfg.t_s_s
+    cuts = set()
+    for _ in range(60):
+        v0 = rng.normal(0.0, 1.0, 3) * limits.v_max_m_s
+        a0 = rng.normal(0.0, 1.0, 3) * limits.a_max_m_s2 * 0.5
+        ref = rng.normal(0.0, 4.0, 3)
+        mode = LawMode.GOAL if rng.random() < 0.5 else LawMode.ESCAPE
+        r = engine.rollout(mode, 0.0, np.zeros(3), v0, ref, a0_W=a0)
+        for keep in (1, engine.n_h, len(r) - 2, len(r) - 1, int(rng.integers(1, len(r)))):
+            got = int(stoppable_kernel(r.p_W, r.v_W, r.a_W, keep, T, *stop_limits(limits)))
+            assert got == _stoppable_by_stop_fits(r, limits, keep)
+            cuts.add(got < keep)
+    assert cuts == {True, False}  # both a cut and none happened
