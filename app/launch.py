@@ -248,7 +248,7 @@ def _result_json(cfg: Any, report: Any, sim_status: dict[str, Any] | None, run_d
 def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     """What ``depthpilot run`` does; returns the exit code (0 only for success)."""
     from app.flightlog.writer import FlightLogWriter
-    from app.runtime.depth import DepthRecorder, open_depth_source
+    from app.runtime.depth import DepthRecorder, check_depth_source, open_depth_source
     from app.runtime.supervisor import Supervisor
     from app.runtime.vehicle import MavsdkVehicle
 
@@ -262,6 +262,8 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     control_keys = server_keys_for(operator_cfg)  # before anything starts: bad keys fly nothing
     if args.connect is not None and args.sim_args:
         raise UsageError("simulator options only apply without --connect")
+    if args.depth is not None:
+        check_depth_source(args.depth, record=args.record)  # before a simulator starts or a run directory is made
 
     run_dir = Path(args.log_dir) if args.log_dir else _default_run_dir(cfg.mission)
     header = {

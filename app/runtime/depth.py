@@ -500,6 +500,17 @@ class ReplayDepthSource:
         self._core.end()
 
 
+def check_depth_source(spec: str, record: bool = False) -> None:
+    """Raise the UsageError :func:`open_depth_source` would for ``spec`` (and ``--record``), opening nothing.
+
+    For a command to refuse a bad source before it starts a simulator or writes a run
+    directory: the sources' constructors only check their arguments.
+    """
+    if record and spec.startswith("replay:"):
+        raise UsageError("cannot record a replayed depth source")
+    open_depth_source(spec)
+
+
 def open_depth_source(
     spec: str,
     *,

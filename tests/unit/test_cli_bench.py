@@ -79,3 +79,27 @@ def test_the_stream_benchmark_refuses_a_priority_for_the_event_loop_streamer() -
 
     with pytest.raises(DepthpilotError, match="streamer thread's"):
         run(quick=True, streamer_in="loop", realtime_priority=10)
+
+
+@pytest.mark.parametrize(
+    "depth, message",
+    [
+        ("bogus:1", "expected tcp://HOST:PORT or replay:FILE"),
+        ("tcp://127.0.0.1:99999", "expected tcp://HOST:PORT or replay:FILE"),
+        ("replay:/nonexistent/depth.rec", "not found"),
+    ],
+)
+def test_a_bad_depth_source_is_refused_before_a_simulator_starts(depth: str, message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / "run"
+    assert main(["run", "missions/obstacle_field.yaml", "--depth", depth, "--log", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "starting the built-in simulator" not in err
+    assert not run_dir.exists()
+
+
+def test_recording_a_replayed_depth_source_is_refused_before_a_simulator_starts(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = tmp_path / "depth.rec"
+    rec.write_bytes(b"")
+    assert main(["run", "missions/obstacle_field.yaml", "--depth", f"replay:{rec}", "--record", "--log", str(tmp_path / "run")]) == 2
+    assert "cannot record a replayed depth source" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
