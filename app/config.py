@@ -143,8 +143,11 @@ class ShieldConfig(_Model):
     that the camera's view through it contains the sphere of that radius around the
     point (the body): a point far off the optical axis is seen obliquely, and the
     thesis's square alone leaves the outer side of the body outside the rays it
-    checks. With the default sizes, beyond about 0.6 m ahead of the camera the square
-    already contains it and nothing changes; 0 is the thesis's square.
+    checks. The default covers the body (``vehicle.body_radius_m``, 0.17 m) and 5 cm
+    beside it, for the autopilot's tracking error: with the default sizes the square
+    is widened sideways within about 0.55 m ahead of the camera and vertically within
+    about 1.9 m (a sphere of the body's radius alone: within about 0.6 m); 0 is the
+    thesis's square.
     """
 
     psi_x_m: PosFloat = 0.25
@@ -155,9 +158,10 @@ class ShieldConfig(_Model):
     # at the lens. 0 treats every hole as an obstacle.
     hole_fill_px: Annotated[int, Field(ge=0, le=16)] = 2
     facing: ShieldFacing = ShieldFacing.WORLD_X
-    # the body sphere the widened shield must show whole (app.perception.collision); it
-    # must lie before the shield plane, so at most psi_x_m
-    cover_radius_m: NonNegFloat = 0.17
+    # the sphere the widened shield must show whole (app.perception.collision): the
+    # body's 0.17 m and 5 cm beside it; it must lie before the shield plane, so at most
+    # psi_x_m
+    cover_radius_m: NonNegFloat = 0.22
 
     @model_validator(mode="after")
     def _cover(self) -> "ShieldConfig":

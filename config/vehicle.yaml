@@ -29,4 +29,4 @@ vehicle:
     psi_y_m: 0.35              # half width: 0.17 m body + props + margin
     psi_z_m: 0.25              # half height
     hole_fill_px: 2            # a stereo hole takes the smallest depth within 2 px; larger holes are obstacles
-    cover_radius_m: 0.17       # each square widened until the camera's view through it shows the body sphere whole (0: the thesis's square)
+    cover_radius_m: 0.22       # each square widened until the camera's view through it shows this sphere whole: the body (0.17 m) and 5 cm for tracking (0: the thesis's square)

@@ -25,9 +25,11 @@ pyramid contains one axis of the shield, so it is a tangent condition in a plane
 the plane of F_S's x and y, with the point at depth h and offset l from the camera,
 ``y_hi = max(psi_y, (h + psi_x) tan(atan2(l, h) + asin(r / d)) - l)`` (d the distance)
 and likewise below and along z. When no finite shield shows the sphere whole (it
-reaches the camera's plane) the point is OUT_OF_VIEW. Ahead of the camera beyond about
-0.6 m (the default sizes) the square already contains the sphere and nothing changes;
-r = 0 is the thesis's square. Everything below speaks of "the square" for that
+reaches the camera's plane) the point is OUT_OF_VIEW. With the default sizes and the
+body's 0.17 m the square already contains the sphere beyond about 0.6 m ahead of the
+camera; the default r, 0.22 m (the body and 5 cm beside it for the autopilot's
+tracking), widens it sideways within about 0.55 m and vertically within about 1.9 m,
+by 3 cm at 1 m. r = 0 is the thesis's square. Everything below speaks of "the square" for that
 rectangle.
 
 Definition (the one the dense reference in :mod:`app.perception.reference` reads

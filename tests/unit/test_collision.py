@@ -321,15 +321,28 @@ def test_an_obstacle_beside_an_oblique_point_passes_the_square_but_not_the_widen
 
 
 def test_straight_ahead_the_widened_shield_is_the_square(camera) -> None:
+    # the body sphere alone (0.17 m): beyond about 0.6 m on the axis the square shows it whole
+    body = ShieldConfig(cover_radius_m=0.17)
     frame = make_frame(camera, render_depth(camera, np.eye(3), P0, [Wall(6.0)]))
     c = camera.camera_pose_W(frame.R_WB, frame.p_WB_W)[1]
     near = [[0.65, 0.0, 0.0]]  # just beyond the near field's 0.6 m on the axis
     q = c + np.array(near + [[d, y, z] for d in (1.5, 3.0, 5.0) for y in (-0.3, 0.0, 0.3) for z in (-0.2, 0.2)])
-    e = shield_extents(q, ShieldConfig(), np.eye(3), c)
+    e = shield_extents(q, body, np.eye(3), c)
     np.testing.assert_array_equal(e, np.tile([-0.35, 0.35, -0.25, 0.25], (len(q), 1)))
     np.testing.assert_array_equal(
-        CollisionChecker(camera, ShieldConfig()).check(frame, q), CollisionChecker(camera, ShieldConfig(cover_radius_m=0.0)).check(frame, q)
+        CollisionChecker(camera, body).check(frame, q), CollisionChecker(camera, ShieldConfig(cover_radius_m=0.0)).check(frame, q)
     )
+
+
+def test_the_default_sphere_widens_the_square_vertically_out_to_about_two_metres(camera) -> None:
+    # the default covers the body and 5 cm beside it (0.22 m): on the axis the square's
+    # half height (0.25 m, its plane 0.25 m beyond the point) shows that sphere whole
+    # from 1.94 m ahead of the lens on; its half width (0.35 m) from 0.55 m
+    c = np.array([0.0, 0.0, 1.5])
+    for d, tall, wide in ((1.0, True, False), (1.9, True, False), (2.0, False, False), (0.5, True, True), (5.0, False, False)):
+        y_lo, y_hi, z_lo, z_hi = shield_extents(c + np.array([[d, 0.0, 0.0]]), ShieldConfig(), np.eye(3), c)[0]
+        assert bool(z_hi > 0.25 and z_lo < -0.25) is tall, d
+        assert bool(y_hi > 0.35 and y_lo < -0.35) is wide, d
 
 
 def test_widened_extents_are_tangent_to_the_body_and_contain_the_square() -> None:

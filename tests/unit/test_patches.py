@@ -142,9 +142,12 @@ def test_near_field_grows_with_pitch() -> None:
     # widened: the body sphere (0.17 m, centre 0.02 m below the lens) inside the
     # vertical half view a, the shield 0.25 m beyond its centre
     a = np.arctan(90 / CAMERA.fy_px)
-    widened = near_field_depth_m(CAMERA, ShieldConfig(), np.eye(3))
+    body = ShieldConfig(cover_radius_m=0.17)
+    widened = near_field_depth_m(CAMERA, body, np.eye(3))
     assert widened == pytest.approx(0.25 + (0.17 + 0.02 * np.cos(a)) / np.sin(a), rel=1e-6)
-    assert near_field_depth_m(CAMERA, ShieldConfig(), rotation_zxy(0.0, np.radians(10), 0.0)) > widened > level
+    assert near_field_depth_m(CAMERA, body, rotation_zxy(0.0, np.radians(10), 0.0)) > widened > level
+    # the default sphere, the body and 5 cm beside it, reaches farther
+    assert near_field_depth_m(CAMERA, ShieldConfig(), np.eye(3)) == pytest.approx(0.25 + (0.22 + 0.02 * np.cos(a)) / np.sin(a), rel=1e-6)
 
 
 def test_the_near_field_of_a_widened_shield_reaches_farther_off_the_axis() -> None:
@@ -220,8 +223,8 @@ def test_a_creep_blind_all_the_way_beside_the_view_is_out_of_view() -> None:
     # from rest just ahead of the lens, 0.15 m forward and 0.16 m aside: within half a
     # shield of the start all the way, every sample in the near field, none seen; the
     # samples past the near field's depth are near only because their body sphere
-    # meets the view's edge, on a side no frame has shown
-    checker = CollisionChecker(CAMERA, ShieldConfig())
+    # meets the view's edge, on a side no frame has shown (the body sphere alone, 0.17 m)
+    checker = CollisionChecker(CAMERA, ShieldConfig(cover_radius_m=0.17))
     frame = _wall_frame(8.0)
     r = ENGINE.rollout(LawMode.ESCAPE, 0.0, (0.4, 0.12, 1.5), (0, 0, 0), (0.55, 0.28, 1.5))
     kind = checker.near_field_kind(frame, r.p_W)
