@@ -29,8 +29,8 @@ reaches the camera's plane) the point is OUT_OF_VIEW. With the default sizes and
 body's 0.17 m the square already contains the sphere beyond about 0.6 m ahead of the
 camera; the default r, 0.22 m (the body and 5 cm beside it for the autopilot's
 tracking), widens it sideways within about 0.55 m and vertically within about 1.9 m,
-by 3 cm at 1 m. r = 0 is the thesis's square. Everything below speaks of "the square" for that
-rectangle.
+by 3 cm at 1 m. r = 0 is the thesis's square. Everything below speaks of "the
+square" for that rectangle.
 
 Definition (the one the dense reference in :mod:`app.perception.reference` reads
 literally, and the one this module computes exactly):
