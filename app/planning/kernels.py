@@ -38,7 +38,7 @@ __all__ = [
     "rollout_verdicts_kernel",
     "s_curve_kernel",
     "seen_distance_kernel",
-    "polyline_head_kernel",
+    "stop_reach_kernel",
     "stoppable_kernel",
     "check_rollouts_kernel",
     "seen_add_kernel",
@@ -462,50 +462,49 @@ def seen_distance_kernel(q, keys, cell, z_m, band, upper, bits, offset):  # type
     return out
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _polyline_head(P, start):  # type: ignore[no-untyped-def]
-    """:func:`polyline_head_kernel` of ``P[start:]``."""
-    u = np.full(3, np.nan)
-    total = 0.0
-    found = False
-    for k in range(start, P.shape[0] - 1):
-        dx, dy, dz = P[k + 1, 0] - P[k, 0], P[k + 1, 1] - P[k, 1], P[k + 1, 2] - P[k, 2]
-        length = math.sqrt(dx * dx + dy * dy + dz * dz)
-        if length > 1e-9:
-            if not found:
-                u[0], u[1], u[2] = dx / length, dy / length, dz / length
-                found = True
-            total += length
-    return u, total
+@numba.njit(
+    types.Tuple((float64, float64))(_in_mat, _in_mat, _in_mat, int64, float64, float64, float64, float64, float64),
+    cache=True,
+    nogil=True,
+)
+def stop_reach_kernel(P, V, A, i, T, a_lim, j, drag, onset):  # type: ignore[no-untyped-def]
+    """(length of the S-curve stop from sample ``i``, length of the polyline ``P[i:]``), metres.
 
-
-@numba.njit(types.Tuple((_vec, float64))(_in_mat), cache=True, nogil=True)
-def polyline_head_kernel(P):  # type: ignore[no-untyped-def]
-    """(unit direction of the first segment longer than 1e-9 m, total length of those segments) of ``P`` (N, 3).
-
-    The direction is NaN when there is no such segment. The lengths are summed in
-    order, as :func:`app.planning.patches._polyline`'s cumulative sum does.
+    ``P``, ``V``, ``A`` (N, 3): a path's positions, velocities and accelerations. The
+    stop (:func:`s_curve_kernel`, deceleration ``a_lim``, ramp ``j``, the ``drag``
+    and the ``onset``; ``j`` and ``onset`` may be inf) starts from the velocity and
+    acceleration of sample ``i`` along the direction of the first segment after it
+    longer than 1e-9 m; the lengths are summed in order, as
+    :func:`app.planning.patches._polyline`'s cumulative sum does. (0, 0) when no
+    segment is that long (a path that does not move: nothing to stop along).
     """
-    return _polyline_head(P, 0)
+    u0 = u1 = u2 = math.nan
+    length = 0.0
+    for k in range(i, P.shape[0] - 1):
+        dx, dy, dz = P[k + 1, 0] - P[k, 0], P[k + 1, 1] - P[k, 1], P[k + 1, 2] - P[k, 2]
+        seg = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if seg > 1e-9:
+            if not math.isfinite(u0):
+                u0, u1, u2 = dx / seg, dy / seg, dz / seg
+            length += seg
+    if not math.isfinite(u0):
+        return 0.0, 0.0
+    v0 = (V[i, 0] * u0 + V[i, 1] * u1) + V[i, 2] * u2
+    a0 = (A[i, 0] * u0 + A[i, 1] * u1) + A[i, 2] * u2
+    ss, _, _ = s_curve_kernel(max(0.0, v0), a0, T, a_lim, j, drag, onset)
+    return (ss[-1] if ss.shape[0] else 0.0), length
 
 
 @numba.njit(cache=True, nogil=True)
 def _stop_fits_at(P, V, A, i, T, a_lim, j, drag, onset):  # type: ignore[no-untyped-def]
-    """Whether the S-curve stop from sample ``i`` (its velocity and acceleration along the path) ends on ``P[i:]``.
+    """:func:`app.planning.patches.stop_fits` from sample ``i``, with the stop's limits given.
 
-    :func:`app.planning.patches.stop_fits` with the stop's limits given: from the
-    last sample, only at rest.
+    From the last sample a stop fits only at rest (nothing is left to stop on).
     """
-    n = P.shape[0]
-    if i == n - 1:
+    if i == P.shape[0] - 1:
         return not (V[i, 0] != 0.0 or V[i, 1] != 0.0 or V[i, 2] != 0.0)
-    u, length = _polyline_head(P, i)
-    if not math.isfinite(u[0]):
-        return True  # a path that does not move: nothing to stop along
-    v0 = (V[i, 0] * u[0] + V[i, 1] * u[1]) + V[i, 2] * u[2]
-    a0 = (A[i, 0] * u[0] + A[i, 1] * u[1]) + A[i, 2] * u[2]
-    ss, _, _ = s_curve_kernel(max(0.0, v0), a0, T, a_lim, j, drag, onset)
-    return (ss[-1] if ss.shape[0] else 0.0) <= length
+    stop_m, rest_m = stop_reach_kernel(P, V, A, i, T, a_lim, j, drag, onset)
+    return stop_m <= rest_m
 
 
 @numba.njit(

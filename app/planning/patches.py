@@ -60,10 +60,10 @@ from app.planning.kernels import (
     N_F_PARAMS,
     check_rollouts_kernel,
     follow_yaw_kernel,
-    polyline_head_kernel,
     rollout_kernel,
     rollouts_kernel,
     s_curve_kernel,
+    stop_reach_kernel,
 )
 from app.planning.lqr import LawMode, LqrDesign, LqrLaw
 from app.planning.route import SeenMap
@@ -761,7 +761,7 @@ def stop_along(
 
     def fits(k: int) -> bool:
         """A stop from sample k at a_max ends on the rest of the path."""
-        stop_m, rest_m = _stop_reach(path.p_W[k:], path.v_W[k], path.a_W[k], T, a_max_m_s2, j, shape[0], shape[1])
+        stop_m, rest_m = stop_reach_kernel(path.p_W, path.v_W, path.a_W, k, T, a_max_m_s2, j, shape[0], shape[1])
         return stop_m <= rest_m
 
     if latest and len(path) > 2:
@@ -775,24 +775,6 @@ def stop_along(
         if best > 0:
             return Trajectory.concat([path.slice(1, best + 1), _stop_from(path.slice(best), T, a_max_m_s2, j, max_boost, shape)])
     return _stop_from(path, T, a_max_m_s2, j, max_boost, shape)
-
-
-def _stop_reach(
-    P: NDArray[np.float64],
-    v0_W: NDArray[np.float64],
-    a0_W: NDArray[np.float64],
-    T: float,
-    a_max: float,
-    j: float,
-    drag: float,
-    onset: float,
-) -> tuple[float, float]:
-    """(length of the S-curve stop from (v0, a0) at ``P[0]``, length of the polyline ``P``), metres."""
-    u0, length = polyline_head_kernel(P)
-    if not math.isfinite(u0[0]):
-        return 0.0, 0.0  # a path that does not move: nothing to stop along
-    ss, _, _ = s_curve_kernel(max(0.0, float(v0_W @ u0)), float(a0_W @ u0), T, a_max, j, drag, onset)
-    return (float(ss[-1]) if ss.size else 0.0), float(length)
 
 
 def stop_fits(path: Rollout | Trajectory, limits: LimitsConfig, start: int = 0, max_boost: float = STOP_MAX_BOOST) -> bool:
@@ -825,7 +807,7 @@ def stop_reach(
         return (math.inf if bool(np.any(path.v_W[start])) else 0.0), 0.0
     T = float(path.t_s[1] - path.t_s[0])
     a_lim, j_lim, drag, onset = stop_limits(limits, max_boost)
-    return _stop_reach(path.p_W[start:], path.v_W[start], path.a_W[start], T, a_lim, j_lim, drag, onset)
+    return stop_reach_kernel(path.p_W, path.v_W, path.a_W, start, T, a_lim, j_lim, drag, onset)
 
 
 def stop_limits(limits: LimitsConfig, max_boost: float = STOP_MAX_BOOST) -> tuple[float, float, float, float]:

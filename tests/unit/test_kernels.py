@@ -36,6 +36,7 @@ from app.planning.kernels import (
     rollout_kernel,
     rollout_verdicts_kernel,
     seen_add_kernel,
+    stop_reach_kernel,
     stoppable_kernel,
     trail_pick_kernel,
 )
@@ -144,6 +145,7 @@ _CHECK_INPUTS = (
         ),
         (check_kernel, (np.zeros((1, 3), np.float32), *_CHECK_INPUTS)),
         (stoppable_kernel, (np.zeros((3, 3), np.float32), np.zeros((3, 3)), np.zeros((3, 3)), 1, 0.02, 1.0, 1.0, 1.0, 1.0)),
+        (stop_reach_kernel, (np.zeros((3, 3), np.float32), np.zeros((3, 3)), np.zeros((3, 3)), 1, 0.02, 1.0, 1.0, 1.0, 1.0)),
         (depth_policy_kernel, (np.zeros((2, 2)), 0.1, 12.0)),
         (hole_work_kernel, (np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),
         (hole_fill_kernel, (np.zeros((2, 2), np.float32), np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),
