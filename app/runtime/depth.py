@@ -506,9 +506,13 @@ def check_depth_source(spec: str, record: bool = False) -> None:
     For a command to refuse a bad source before it starts a simulator or writes a run
     directory: the sources' constructors only check their arguments.
     """
+    _refuse_recorded_replay(spec, record)
+    open_depth_source(spec)
+
+
+def _refuse_recorded_replay(spec: str, record: bool) -> None:
     if record and spec.startswith("replay:"):
         raise UsageError("cannot record a replayed depth source")
-    open_depth_source(spec)
 
 
 def open_depth_source(
@@ -525,9 +529,8 @@ def open_depth_source(
     UsageError
         Any other spec, a bad URL or a missing file.
     """
+    _refuse_recorded_replay(spec, recorder is not None)
     if spec.startswith("replay:"):
-        if recorder is not None:
-            raise UsageError("cannot record a replayed depth source")
         return ReplayDepthSource(spec[len("replay:") :], speed=speed, max_delay_s=max_delay_s)
     if spec.startswith("tcp://"):
         return ZmqDepthSource(spec, max_delay_s=max_delay_s, recorder=recorder)
