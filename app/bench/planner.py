@@ -9,6 +9,16 @@ collision checker (effective depth, range-minimum table) is paid once per depth 
 whatever the planner does, so it is timed separately (``frame_prepare_*``) and
 excluded from ``plan_cycle_*``; ``plan_cycle_with_prepare_p99_ms`` includes it.
 
+``flight_*`` times the hybrid planner as it flies: the steps of lockstep flights at
+640x360 through three worlds of the dense field that missions/obstacle_field.yaml
+flies (:func:`dense_mission`), with depth noise and holes. Only the steps
+that read their frame count (the others find the queue far enough ahead and return
+at once); each is timed without rendering the frame and without its preparation,
+as ``plan_cycle_*`` is, and ``flight_plan_cycle_with_prepare_p99_ms`` includes the
+preparation. A flight carries what the scenes above do not: the point memory, the
+earlier views and the seen map fill up, and the route search runs when it is
+blocked at rest.
+
 ``route_*`` times :func:`~app.planning.route.find_route` over the map of the blocked
 scenes' returns, 20 m from the goal: the planner looks for a route at most every
 ``planner.route.replan_s`` (2 Hz), and only once it has been blocked at rest, so
@@ -22,17 +32,23 @@ from typing import Any
 
 import numpy as np
 
-from app.config import CameraConfig, PlannerConfig, ShieldConfig
+from app.config import CameraConfig, ObstacleFieldMission, PlannerConfig, RandomFieldSpec, ShieldConfig, WorldConfig
+from app.eval.sweep import RenderTimedFrame, TimedPlanner
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.memory import frame_returns
 from app.planning.apf import ApfPlanner
+from app.planning import make_planner
 from app.planning.hybrid import HybridPlanner
 from app.planning.protocol import Goal, ModeSwitch
 from app.planning.route import SeenMap, find_route
 from app.planning.trajectory import TrajectorySample
+from app.sim.lockstep import fly_lockstep
 from app.state import VehicleState
 
-__all__ = ["run", "render_boxes"]
+__all__ = ["dense_mission", "run", "render_boxes"]
+
+# the worlds of the flights timed: the dense field's seed and the next two
+FLIGHT_SEEDS = (7, 8, 9)
 
 
 def render_boxes(
@@ -67,6 +83,110 @@ def _scene(seed: int, blocked: bool) -> list[tuple[tuple[float, float, float], t
     if blocked:
         boxes.append(((2.6, 0.1, 1.5), (0.5, 0.8, 4.0)))
     return boxes
+
+
+class _FlightTimer(TimedPlanner):
+    """A :class:`TimedPlanner` that counts only the steps that read their frame, less its preparation.
+
+    Attributes
+    ----------
+    cycle_s, prepare_s : list of float
+        Per step that read its frame: the step's wall time without rendering the
+        image and without the collision checker's preparation of the frame; that
+        preparation. Seconds.
+    skipped : int
+        Steps that did not read their frame.
+    """
+
+    def __init__(self, inner: Any) -> None:
+        super().__init__(inner)
+        self.cycle_s: list[float] = []
+        self.prepare_s: list[float] = []
+        self.skipped = 0
+        self._prep_s = 0.0
+        checker = inner.checker
+        prepare = checker.prepare
+
+        def timed_prepare(frame: Any) -> Any:
+            r0 = getattr(frame, "render_s", 0.0)
+            t0 = time.perf_counter()
+            out = prepare(frame)
+            self._prep_s += time.perf_counter() - t0 - (getattr(frame, "render_s", 0.0) - r0)
+            return out
+
+        # the bench's own planner: its checker is timed in place
+        checker.prepare = timed_prepare
+
+    def step(self, state: Any, vehicle_state: Any, frame: Any, queue_end: Any) -> Any:
+        timed = RenderTimedFrame(frame)
+        self._prep_s = 0.0
+        t0 = time.perf_counter()
+        out = self.inner.step(state, vehicle_state, timed, queue_end)
+        wall = time.perf_counter() - t0 - timed.render_s
+        self.plan_s.append(wall)
+        if timed.reads:
+            self.cycle_s.append(wall - self._prep_s)
+            self.prepare_s.append(self._prep_s)
+        else:
+            self.skipped += 1
+        return out
+
+
+def dense_mission(seed: int = 7, timeout_s: float = 40.0) -> ObstacleFieldMission:
+    """missions/obstacle_field.yaml with its world's random field seeded ``seed`` (7: the mission's own)."""
+    field = RandomFieldSpec(
+        seed=seed,
+        count=40,
+        kinds=("cylinder", "box"),
+        radius_range_m=(0.2, 0.4),
+        height_range_m=(3.0, 5.0),
+        region_min_W_m=(3.0, -5.0),
+        region_max_W_m=(17.0, 5.0),
+        clear_radius_m=1.5,
+    )
+    return ObstacleFieldMission(
+        mission="obstacle_field",
+        name="dense field, hybrid planner",
+        world=WorldConfig(bounds_min_W_m=(-5.0, -10.0, 0.0), bounds_max_W_m=(30.0, 10.0, 8.0), random_fields=(field,)),
+        takeoff_altitude_m=1.5,
+        timeout_s=timeout_s,
+        start_W_m=(0.0, 0.0, 1.5),
+        goal_x_m=20.0,
+        goal_y_m=0.0,
+        cruise_altitude_m=1.5,
+        geofence_min_W_m=(-5.0, -10.0, 0.0),
+        geofence_max_W_m=(30.0, 10.0, 8.0),
+    )
+
+
+def _flight(quick: bool) -> dict[str, Any]:
+    """The ``flight_*`` keys: plan cycles of lockstep flights at the configured resolution."""
+    cycle_s: list[float] = []
+    prepare_s: list[float] = []
+    skipped = 0
+    outcomes = []
+    for seed in FLIGHT_SEEDS[:1] if quick else FLIGHT_SEEDS:
+        mission = dense_mission(seed, 6.0 if quick else 40.0)
+        camera = CameraModel.from_config(mission.vehicle.camera)
+        timer = _FlightTimer(make_planner(mission.planner, camera, mission.vehicle.shield))
+        res = fly_lockstep(mission, planner=timer)
+        cycle_s += timer.cycle_s
+        prepare_s += timer.prepare_s
+        skipped += timer.skipped
+        outcomes.append(res.outcome.value)
+    c50, c99, cmax = _percentiles(cycle_s)
+    _, w99, _ = _percentiles([a + b for a, b in zip(cycle_s, prepare_s)])
+    q50, _, _ = _percentiles(prepare_s)
+    return {
+        "flight_outcomes": outcomes,
+        "flight_cycles": len(cycle_s),
+        "flight_steps_without_frame": skipped,
+        "flight_plan_cycle_p50_ms": c50,
+        "flight_plan_cycle_p99_ms": c99,
+        "flight_plan_cycle_max_ms": cmax,
+        "flight_frame_prepare_p50_ms": q50,
+        "flight_plan_cycle_with_prepare_p99_ms": w99,
+    }
 
 
 def _percentiles(samples_s: list[float]) -> tuple[float, float, float]:
@@ -136,6 +256,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         t0 = time.perf_counter()
         route = find_route(seen, p_W, goal.p_W, rcfg)
         route_s.append(time.perf_counter() - t0)
+    flight = _flight(quick)
     r50, r99, _ = _percentiles(route_s)
     p50, p99, pmax = _percentiles(plan_s)
     q50, q99, _ = _percentiles(prep_s)
@@ -167,5 +288,6 @@ def run(quick: bool = False) -> dict[str, Any]:
         "route_p99_ms": r99,
         "route_map_cells": len(seen),
         "route_direct": None if route is None else route.direct,
+        **flight,
         "target_plan_cycle_p99_ms": 1.0,
     }

@@ -50,6 +50,7 @@ __all__ = [
     "NOISE_TAG",
     "PLANNERS",
     "Progress",
+    "RenderTimedFrame",
     "RunSpec",
     "SweepSpec",
     "derive_seed",
@@ -292,7 +293,7 @@ def vary_mission(
 # --------------------------------------------------------------------------- one run
 
 
-class _RenderTimedFrame(DepthFrame):
+class RenderTimedFrame(DepthFrame):
     """A frame that forwards ``depth_m`` to another (lazy) frame and times that read.
 
     A lockstep frame renders its image when the planner first reads it; that is the
@@ -303,6 +304,8 @@ class _RenderTimedFrame(DepthFrame):
     ----------
     render_s : float
         Wall time spent reading the inner frame's image, seconds.
+    reads : int
+        How often the image was read.
     """
 
     def __init__(self, inner: DepthFrame) -> None:
@@ -313,6 +316,7 @@ class _RenderTimedFrame(DepthFrame):
                 object.__setattr__(self, f.name, getattr(inner, f.name))
         object.__setattr__(self, "_inner", inner)
         object.__setattr__(self, "render_s", 0.0)
+        object.__setattr__(self, "reads", 0)
 
     @property  # type: ignore[override]
     def depth_m(self) -> NDArray[np.float32]:  # noqa: D401
@@ -320,6 +324,7 @@ class _RenderTimedFrame(DepthFrame):
         t0 = time.perf_counter()
         d = self._inner.depth_m
         object.__setattr__(self, "render_s", self.render_s + time.perf_counter() - t0)
+        object.__setattr__(self, "reads", self.reads + 1)
         return d
 
 
@@ -327,7 +332,7 @@ class TimedPlanner:
     """A planner of the shared protocol whose ``step`` is timed (wall clock, seconds).
 
     The plan time of a step excludes rendering the lazy depth image (see
-    :class:`_RenderTimedFrame`). The wrapped planner is not changed.
+    :class:`RenderTimedFrame`). The wrapped planner is not changed.
 
     Attributes
     ----------
@@ -343,7 +348,7 @@ class TimedPlanner:
         return self.inner.initial_state(vehicle_state, goal)
 
     def step(self, state: Any, vehicle_state: Any, frame: Any, queue_end: Any) -> Any:
-        timed = _RenderTimedFrame(frame)
+        timed = RenderTimedFrame(frame)
         t0 = time.perf_counter()
         out = self.inner.step(state, vehicle_state, timed, queue_end)
         self.plan_s.append(time.perf_counter() - t0 - timed.render_s)

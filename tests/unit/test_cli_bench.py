@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from app.cli import main
@@ -71,6 +72,61 @@ def test_the_planner_benchmark_times_escaping_and_free_cycles_of_each_planner() 
         assert math.isfinite(out[key]) and out[key] > 0.0, key
     assert out["plan_cycle_p50_ms"] <= out["plan_cycle_p99_ms"] <= out["plan_cycle_max_ms"]
     assert out["route_direct"] is False  # the blocked scenes' returns are in the way
+    # a 6 s flight of the dense field: frames read and planned, others skipped
+    assert out["flight_outcomes"] == ["timeout"]
+    assert out["flight_cycles"] > 10 and out["flight_steps_without_frame"] > 0
+    assert 0.0 < out["flight_plan_cycle_p50_ms"] <= out["flight_plan_cycle_p99_ms"] <= out["flight_plan_cycle_max_ms"]
+    assert out["flight_plan_cycle_with_prepare_p99_ms"] > out["flight_plan_cycle_p99_ms"] * 0.999
+    assert out["flight_frame_prepare_p50_ms"] > 0.0
+
+
+def test_the_planner_benchmark_flies_the_obstacle_field_missions_dense_field() -> None:
+    from app.bench.planner import dense_mission
+    from app.config import load_mission
+
+    shipped = load_mission("missions/obstacle_field.yaml").model_dump()
+    built = dense_mission(7, timeout_s=shipped["timeout_s"]).model_dump()
+    assert built == shipped
+
+
+def test_the_flight_timer_leaves_out_render_and_preparation_and_counts_only_frames_read() -> None:
+    import time
+
+    from app.bench.planner import _FlightTimer
+    from app.config import CameraConfig
+    from app.perception.camera import CameraModel
+    from app.sim.lockstep import LazyDepthFrame
+
+    camera = CameraModel.from_config(CameraConfig(width_px=64, height_px=36))
+
+    class Renderer:
+        def __init__(self) -> None:
+            self.camera = camera
+
+        def render(self, R_WB, p_W, noise=True):
+            time.sleep(0.05)
+            return np.full((36, 64), 5.0, dtype=np.float32)
+
+    class Checker:
+        def prepare(self, frame):
+            frame.depth_m  # the render happens here, as in the collision checker
+            time.sleep(0.05)
+
+    class Planner:
+        checker = Checker()
+
+        def step(self, state, vehicle_state, frame, queue_end):
+            if state == "read":
+                self.checker.prepare(frame)
+                time.sleep(0.02)
+            return state, None, ()
+
+    timer = _FlightTimer(Planner())
+    timer.step("read", None, LazyDepthFrame(Renderer(), 1.0, np.eye(3), np.zeros(3), seq=1), None)
+    timer.step("skip", None, LazyDepthFrame(Renderer(), 1.1, np.eye(3), np.zeros(3), seq=2), None)
+    assert timer.skipped == 1 and len(timer.cycle_s) == len(timer.prepare_s) == 1
+    assert 0.02 <= timer.cycle_s[0] < 0.045  # neither the 50 ms render nor the 50 ms preparation
+    assert 0.05 <= timer.prepare_s[0] < 0.095  # the preparation without the render
 
 
 def test_the_stream_benchmark_refuses_a_priority_for_the_event_loop_streamer() -> None:

@@ -164,7 +164,7 @@ def _policy_by_masks(d: np.ndarray, camera, hole_fill_px: int) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("hole_fill_px", [0, 1, 2])
+@pytest.mark.parametrize("hole_fill_px", [0, 1, 2, 5, 16])
 def test_the_depth_policy_is_the_one_of_the_masks_pixel_for_pixel(small_camera, hole_fill_px) -> None:
     rng = np.random.default_rng(hole_fill_px)
     h, w = small_camera.height_px, small_camera.width_px
@@ -177,6 +177,12 @@ def test_the_depth_policy_is_the_one_of_the_masks_pixel_for_pixel(small_camera, 
     pick = rng.random((h, w)) < 0.4
     d[pick] = rng.choice(values, int(pick.sum()))
     d[10:20, 30:45] = np.nan
+    # holes on the image's edges and corners, one among rays beyond range only
+    d[0, :7] = np.nan
+    d[-3:, -3:] = 0.0
+    d[:, 0] = np.where(rng.random(h) < 0.5, np.nan, d[:, 0])
+    d[30:35, 60:65] = np.inf
+    d[32, 62] = np.nan
     got = effective_depth(d, small_camera, hole_fill_px)
     want = _policy_by_masks(d, small_camera, hole_fill_px)
     assert got.dtype == np.float32 and got.shape == d.shape
