@@ -42,6 +42,7 @@ __all__ = [
     "stoppable_kernel",
     "check_rollouts_kernel",
     "seen_add_kernel",
+    "route_search_kernel",
 ]
 
 _vec = float64[::1]
@@ -743,3 +744,144 @@ def seen_add_kernel(p, depth, max_depth, keys, cell, z_m, band, bits, offset):  
             out[k] = key
             k += 1
     return out[:k].copy(), True
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow(keys, nodes, cap):  # type: ignore[no-untyped-def]
+    """The heap's arrays (keys (n, 2), nodes (n,)) copied into arrays of ``cap`` entries."""
+    k2 = np.empty((cap, 2), dtype=np.float64)
+    n2 = np.empty(cap, dtype=np.int64)
+    k2[: keys.shape[0]] = keys
+    n2[: nodes.shape[0]] = nodes
+    return k2, n2
+
+
+@numba.njit(cache=True, nogil=True)
+def _less(a0, a1, an, b0, b1, bn):  # type: ignore[no-untyped-def]
+    """Whether the heap entry (a0, a1, an) comes before (b0, b1, bn): by the first key, the second, the node."""
+    if a0 != b0:
+        return a0 < b0
+    if a1 != b1:
+        return a1 < b1
+    return an < bn
+
+
+@numba.njit(cache=True, nogil=True)
+def _heap_push(keys, nodes, size, k0, k1, node):  # type: ignore[no-untyped-def]
+    """Push the entry (k0, k1, node) on the binary min-heap of the first ``size`` entries; the new size."""
+    k = size
+    while k > 0:
+        up = (k - 1) >> 1
+        if not _less(k0, k1, node, keys[up, 0], keys[up, 1], nodes[up]):
+            break
+        keys[k, 0], keys[k, 1], nodes[k] = keys[up, 0], keys[up, 1], nodes[up]
+        k = up
+    keys[k, 0], keys[k, 1], nodes[k] = k0, k1, node
+    return size + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _heap_pop(keys, nodes, size):  # type: ignore[no-untyped-def]
+    """Remove the first entry of the heap (``size`` > 0); the new size (the entry is left at ``size - 1``)."""
+    size -= 1
+    k0, k1, node = keys[size, 0], keys[size, 1], nodes[size]
+    t0, t1, top = keys[0, 0], keys[0, 1], nodes[0]
+    k = 0
+    while True:
+        c = 2 * k + 1
+        if c >= size:
+            break
+        if c + 1 < size and _less(keys[c + 1, 0], keys[c + 1, 1], nodes[c + 1], keys[c, 0], keys[c, 1], nodes[c]):
+            c += 1
+        if not _less(keys[c, 0], keys[c, 1], nodes[c], k0, k1, node):
+            break
+        keys[k, 0], keys[k, 1], nodes[k] = keys[c, 0], keys[c, 1], nodes[c]
+        k = c
+    if size > 0:
+        keys[k, 0], keys[k, 1], nodes[k] = k0, k1, node
+    keys[size, 0], keys[size, 1], nodes[size] = t0, t1, top
+    return size
+
+
+@numba.njit(
+    types.Tuple((float64, int64[::1]))(types.Array(numba.boolean, 2, "C", readonly=True), int64, int64, int64, _in_vec, float64),
+    cache=True,
+    nogil=True,
+)
+def route_search_kernel(free, si, sj, jg, exit_cost, cell):  # type: ignore[no-untyped-def]
+    """(length, cells): the shortest 8-connected way over the ``free`` cells (ny, nx) from (si, sj) out through column ``jg``.
+
+    A step joins two free cells side by side (``cell`` long) or corner to corner
+    (``cell`` sqrt 2), whatever their other neighbours. The way ends by leaving
+    from a cell (i, jg) at ``exit_cost[i]`` (+inf: not there). ``cells`` are the
+    flat indices ``i nx + j`` from the start to that cell; ``length`` includes the
+    exit cost; (+inf, empty) when no way is left. A* with the distance to column
+    ``jg`` in whole cells as its (consistent) estimate, so only the cells that
+    could lie on a shortest way are expanded. Of cells of equal estimated length
+    the one with more of its way behind it is expanded first, then the smaller
+    index: of several shortest ways, the one found is the same on every machine.
+    """
+    ny, nx = free.shape
+    n = ny * nx
+    sink = n
+    dist = np.full(n + 1, np.inf)
+    pred = np.full(n + 1, -1, dtype=np.int64)
+    done = np.zeros(n + 1, dtype=numba.boolean)
+    cap = 8 * 1024
+    hkeys = np.empty((cap, 2), dtype=np.float64)
+    hnodes = np.empty(cap, dtype=np.int64)
+    start = si * nx + sj
+    dist[start] = 0.0
+    h0 = abs(jg - sj) * cell
+    size = _heap_push(hkeys, hnodes, 0, h0, h0, start)
+    diag = cell * math.sqrt(2.0)
+    while size > 0:
+        size = _heap_pop(hkeys, hnodes, size)
+        u = hnodes[size]
+        if done[u]:
+            continue
+        done[u] = True
+        if u == sink:
+            break
+        i, j = u // nx, u % nx
+        du = dist[u]
+        if j == jg and exit_cost[i] < np.inf:
+            d = du + exit_cost[i]
+            if d < dist[sink]:
+                dist[sink], pred[sink] = d, u
+                if size == cap:
+                    cap *= 2
+                    hkeys, hnodes = _grow(hkeys, hnodes, cap)
+                size = _heap_push(hkeys, hnodes, size, d, 0.0, sink)
+        for di in range(-1, 2):
+            a = i + di
+            if a < 0 or a >= ny:
+                continue
+            for dj in range(-1, 2):
+                b = j + dj
+                if (di == 0 and dj == 0) or b < 0 or b >= nx or not free[a, b]:
+                    continue
+                v = a * nx + b
+                if done[v]:
+                    continue
+                d = du + (cell if di == 0 or dj == 0 else diag)
+                if d < dist[v]:
+                    dist[v], pred[v] = d, u
+                    if size == cap:
+                        cap *= 2
+                        hkeys, hnodes = _grow(hkeys, hnodes, cap)
+                    h = abs(jg - b) * cell
+                    size = _heap_push(hkeys, hnodes, size, d + h, h, v)
+    if not done[sink]:
+        return np.inf, np.empty(0, dtype=np.int64)
+    m = 0
+    u = pred[sink]
+    while u >= 0:
+        m += 1
+        u = pred[u]
+    cells = np.empty(m, dtype=np.int64)
+    u = pred[sink]
+    for k in range(m - 1, -1, -1):
+        cells[k] = u
+        u = pred[u]
+    return dist[sink], cells

@@ -16,10 +16,15 @@ is still checked against the depth image and the point memory: the route only
 chooses where the GOAL law goes.
 
 The grid spans the vehicle and the goal and ``margin_m`` around them, so a route
-never leaves that box. The shortest paths come from
-:func:`scipy.sparse.csgraph.dijkstra` from one node joined to every free cell of the
-goal plane (each joined at ``lateral_weight`` times its distance from the goal line),
-so the route ends where on the plane is cheapest.
+never leaves that box. The shortest way is an A* search from the vehicle's cell
+that leaves the grid through any free cell of the goal plane x = x_g, at
+``lateral_weight`` times that cell's distance from the goal line, so the route ends
+where on the plane is cheapest (:func:`app.planning.kernels.route_search_kernel`,
+compiled). Written by hand, not :func:`scipy.sparse.csgraph.dijkstra`: that has
+no target to stop at, so it found every cell's distance from the plane, on a sparse
+matrix of the grid built at each search (8-14 ms over the 38,400 cells of a 32 m x
+12 m grid, the largest single cost of a plan cycle in flight); the search toward
+one start expands only the cells that can lie on a shortest way.
 """
 
 from __future__ import annotations
@@ -31,12 +36,10 @@ from typing import ClassVar
 import numpy as np
 from numpy.typing import NDArray
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import dijkstra
 
 from app.config import RouteConfig
 from app.errors import PlanningError
-from app.planning.kernels import seen_add_kernel, seen_distance_kernel
+from app.planning.kernels import route_search_kernel, seen_add_kernel, seen_distance_kernel
 
 __all__ = ["Route", "SeenMap", "climb_limited", "find_route"]
 
@@ -232,44 +235,17 @@ def find_route(
         # start from the nearest free cell
         _, (ni, nj) = ndimage.distance_transform_edt(blocked, return_indices=True)
         si, sj = int(ni[si, sj]), int(nj[si, sj])
-    n = nx * ny
-    idx = np.arange(n).reshape(ny, nx)
-    rows, cols, wts = [], [], []
-    for di, dj, w in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2.0)), (1, -1, math.sqrt(2.0))):
-        a = idx[: ny - di, max(0, -dj) : nx - max(0, dj)]
-        b = idx[di:, max(0, dj) : nx + min(0, dj)]
-        ok = free.ravel()[a.ravel()] & free.ravel()[b.ravel()]
-        rows.append(a.ravel()[ok])
-        cols.append(b.ravel()[ok])
-        wts.append(np.full(int(ok.sum()), w * c))
-    # the goal plane: the first column whose centre is at or past x_g, joined to one
-    # source node at its lateral cost
+    # the goal plane: the first column whose centre is at or past x_g, left from
+    # each free cell at its lateral cost
     jg = min(max(int(math.ceil((g[0] - x0) / c - 0.5)), 0), nx - 1)
-    gi = np.flatnonzero(free[:, jg])
-    if gi.size == 0:
+    yc = y0 + (np.arange(ny) + 0.5) * c
+    exit_cost = np.where(free[:, jg], 1e-9 + cfg.lateral_weight * np.abs(yc - g[1]), np.inf)
+    total, cells = route_search_kernel(free, si, sj, jg, exit_cost, c)
+    if not math.isfinite(total):
         return None
-    yc = y0 + (gi + 0.5) * c
-    rows.append(np.full(gi.size, n))
-    cols.append(idx[gi, jg])
-    # a zero weight would be no edge in a sparse matrix
-    wts.append(1e-9 + cfg.lateral_weight * np.abs(yc - g[1]))
-    graph = coo_matrix(
-        (np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n + 1, n + 1)
-    ).tocsr()
-    dist, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
-    start = int(idx[si, sj])
-    if not math.isfinite(float(dist[start])):
-        return None
-    chain = [start]
-    while True:
-        k = int(pred[chain[-1]])
-        if k < 0 or k == n:
-            break
-        chain.append(k)
-    cells = np.array(chain)
     path = np.stack([x0 + (cells % nx + 0.5) * c, y0 + (cells // nx + 0.5) * c], axis=1)
     path = np.vstack([p, path])
-    length = float(dist[start]) + float(np.hypot(*(path[1] - p)))
+    length = total + float(np.hypot(*(path[1] - p)))
 
     skip = cfg.inflate_m + c
     goal_xy = g[:2]

@@ -157,3 +157,53 @@ def test_with_their_depths_only_returns_within_range_are_mapped() -> None:
     np.testing.assert_array_equal(m.add(p, depth, 4.0).keys, m.add(p[depth <= 4.0]).keys)
     with pytest.raises(PlanningError, match="one depth per return"):
         m.add(p, depth[:3], 4.0)
+
+
+def _dijkstra_from_the_plane(free: np.ndarray, jg: int, exit_cost: np.ndarray, cell: float) -> np.ndarray:
+    """Every cell's shortest distance out through column ``jg`` (scipy's Dijkstra over the grid's graph)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    ny, nx = free.shape
+    n = nx * ny
+    idx = np.arange(n).reshape(ny, nx)
+    rows, cols, wts = [], [], []
+    for di, dj, w in ((0, 1, 1.0), (1, 0, 1.0), (1, 1, math.sqrt(2.0)), (1, -1, math.sqrt(2.0))):
+        a = idx[: ny - di, max(0, -dj) : nx - max(0, dj)].ravel()
+        b = idx[di:, max(0, dj) : nx + min(0, dj)].ravel()
+        ok = free.ravel()[a] & free.ravel()[b]
+        rows.append(a[ok])
+        cols.append(b[ok])
+        wts.append(np.full(int(ok.sum()), w * cell))
+    gi = np.flatnonzero(np.isfinite(exit_cost))
+    rows.append(np.full(gi.size, n))
+    cols.append(idx[gi, jg])
+    wts.append(exit_cost[gi])
+    graph = coo_matrix((np.concatenate(wts), (np.concatenate(rows), np.concatenate(cols))), shape=(n + 1, n + 1))
+    return dijkstra(graph.tocsr(), directed=False, indices=n)[:n].reshape(ny, nx)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_compiled_search_finds_a_shortest_way_out_through_the_plane(seed) -> None:
+    from app.planning.kernels import route_search_kernel
+
+    rng = np.random.default_rng(seed)
+    ny, nx, cell = int(rng.integers(5, 40)), int(rng.integers(5, 60)), 0.1
+    free = rng.random((ny, nx)) > rng.uniform(0.0, 0.45)
+    jg = int(rng.integers(0, nx))
+    yc = (np.arange(ny) + 0.5) * cell
+    exit_cost = np.where(free[:, jg], 1e-9 + 0.5 * np.abs(yc - yc[ny // 2]), np.inf)
+    want = _dijkstra_from_the_plane(free, jg, exit_cost, cell)
+    starts = [(int(i), int(j)) for i, j in zip(*np.nonzero(free))]
+    for si, sj in [starts[k] for k in rng.choice(len(starts), min(25, len(starts)), replace=False)]:
+        total, cells = route_search_kernel(free, si, sj, jg, exit_cost, cell)
+        if not np.isfinite(want[si, sj]):
+            assert total == np.inf and cells.size == 0
+            continue
+        assert total == pytest.approx(want[si, sj], rel=1e-12, abs=1e-12)
+        # the way itself: from the start, free cells one step apart, out where it costs what it says
+        i, j = cells // nx, cells % nx
+        assert (i[0], j[0]) == (si, sj) and j[-1] == jg and free[i, j].all()
+        steps = np.hypot(np.diff(i), np.diff(j))
+        assert np.all((steps == 1.0) | (steps == math.sqrt(2.0)))
+        assert float(np.sum(steps) * cell + exit_cost[i[-1]]) == pytest.approx(total, rel=1e-12)
