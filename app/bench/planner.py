@@ -36,8 +36,8 @@ from app.config import CameraConfig, ObstacleFieldMission, PlannerConfig, Random
 from app.eval.sweep import RenderTimedFrame, TimedPlanner
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.memory import frame_returns
-from app.planning.apf import ApfPlanner
 from app.planning import make_planner
+from app.planning.apf import ApfPlanner
 from app.planning.hybrid import HybridPlanner
 from app.planning.protocol import Goal, ModeSwitch
 from app.planning.route import SeenMap, find_route

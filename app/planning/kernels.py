@@ -7,7 +7,7 @@ The check of :func:`app.planning.patches.check_rollouts` (the shields, the near
 field, the memory's distances and the verdicts, :func:`check_rollouts_kernel`) is
 one pass, where about twenty array operations cost a few microseconds each
 whatever their size; :func:`seen_add_kernel` merges a frame's returns into the
-seen map. All are compiled ahead of their first call (the signatures are given,
+seen map, and :func:`route_search_kernel` is the route's A* search over it. All are compiled ahead of their first call (the signatures are given,
 and the machine code is cached beside the module), allocate only their outputs and
 a few scratch arrays, and release the GIL, so the setpoint streamer's thread runs
 while they do. The arithmetic is the interpreter's, operation for operation: IEEE
