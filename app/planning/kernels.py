@@ -7,7 +7,8 @@ The check of :func:`app.planning.patches.check_rollouts` (the shields, the near
 field, the memory's distances and the verdicts, :func:`check_rollouts_kernel`) is
 one pass, where about twenty array operations cost a few microseconds each
 whatever their size; :func:`seen_add_kernel` merges a frame's returns into the
-seen map, and :func:`route_search_kernel` is the route's A* search over it. All are compiled ahead of their first call (the signatures are given,
+seen map, :func:`grow_cells_kernel` grows its cells by the route's inflation and
+:func:`route_search_kernel` is the route's A* search over them. All are compiled ahead of their first call (the signatures are given,
 and the machine code is cached beside the module), allocate only their outputs and
 a few scratch arrays, and release the GIL, so the setpoint streamer's thread runs
 while they do. The arithmetic is the interpreter's, operation for operation: IEEE
@@ -43,6 +44,7 @@ __all__ = [
     "check_rollouts_kernel",
     "seen_add_kernel",
     "route_search_kernel",
+    "grow_cells_kernel",
 ]
 
 _vec = float64[::1]
@@ -885,3 +887,35 @@ def route_search_kernel(free, si, sj, jg, exit_cost, cell):  # type: ignore[no-u
         cells[k] = u
         u = pred[u]
     return dist[sink], cells
+
+
+@numba.njit(
+    types.Array(numba.boolean, 2, "C")(types.Array(int64, 1, "A", readonly=True), types.Array(int64, 1, "A", readonly=True), int64, int64, float64, float64),
+    cache=True,
+    nogil=True,
+)
+def grow_cells_kernel(ii, jj, ny, nx, cell, radius):  # type: ignore[no-untyped-def]
+    """The (ny, nx) cells whose centre lies nearer than ``radius`` to the centre of an occupied cell (``ii``, ``jj``).
+
+    The same cells as ``distance_transform_edt(~occupied) * cell < radius``: an offset
+    (di, dj) in whole cells is within when ``sqrt(di^2 + dj^2) * cell < radius``, the
+    same floats as the transform's distance times the cell. Each occupied cell
+    stamps the offsets within, so the cost is the occupied cells', not the grid's.
+    """
+    out = np.zeros((ny, nx), dtype=numba.boolean)
+    reach = int64(math.ceil(radius / cell)) + 1
+    m = 0
+    di_ = np.empty((2 * reach + 1) ** 2, dtype=np.int64)
+    dj_ = np.empty((2 * reach + 1) ** 2, dtype=np.int64)
+    for di in range(-reach, reach + 1):
+        for dj in range(-reach, reach + 1):
+            if math.sqrt(float(di * di) + float(dj * dj)) * cell < radius:
+                di_[m], dj_[m] = di, dj
+                m += 1
+    for k in range(ii.shape[0]):
+        i0, j0 = ii[k], jj[k]
+        for t in range(m):
+            a, b = i0 + di_[t], j0 + dj_[t]
+            if 0 <= a < ny and 0 <= b < nx:
+                out[a, b] = True
+    return out

@@ -39,7 +39,7 @@ from scipy import ndimage
 
 from app.config import RouteConfig
 from app.errors import PlanningError
-from app.planning.kernels import route_search_kernel, seen_add_kernel, seen_distance_kernel
+from app.planning.kernels import grow_cells_kernel, route_search_kernel, seen_add_kernel, seen_distance_kernel
 
 __all__ = ["Route", "SeenMap", "climb_limited", "find_route"]
 
@@ -208,18 +208,15 @@ def find_route(
             f"route grid of {nx} x {ny} cells is too large: the vehicle is {abs(p[0] - g[0]):.0f} m from the goal; "
             "raise planner.route.cell_m"
         )
-    occ = np.zeros((ny, nx), dtype=bool)
     if len(seen):
         ij = seen.cells()
         jj = ij[:, 0] - int(math.floor(x0 / c))
         ii = ij[:, 1] - int(math.floor(y0 / c))
         # the grid's cells are offset from the map's by x0 mod c: at most one cell, within the inflation
         inside = (ii >= 0) & (ii < ny) & (jj >= 0) & (jj < nx)
-        occ[ii[inside], jj[inside]] = True
-    if occ.any():
-        blocked = ndimage.distance_transform_edt(~occ) * c < cfg.inflate_m
+        blocked = grow_cells_kernel(ii[inside], jj[inside], ny, nx, c, float(cfg.inflate_m))
     else:
-        blocked = occ
+        blocked = np.zeros((ny, nx), dtype=bool)
     free = ~blocked
     if not free.any():
         return None

@@ -1,8 +1,8 @@
 """The mission step in a process of its own, so planning never delays the streamer.
 
 Why a process and not a thread: the planner's numpy and scipy calls hold the
-interpreter lock for as long as they run (the route search's distance transform
-for about a millisecond; the compiled loops release it), whatever
+interpreter lock for as long as they run (each a short call since the heavy loops
+are compiled, and those release it), whatever
 ``sys.setswitchinterval`` says, because the lock is released only between bytecodes.
 In a worker thread every such call delays the setpoint streamer's next deadline by
 as much. In a child process it cannot. The child also runs at a lower scheduling

@@ -32,6 +32,7 @@ from app.perception.memory import frame_returns
 from app.planning.kernels import (
     check_rollouts_kernel,
     follow_yaw_kernel,
+    grow_cells_kernel,
     keep_kernel,
     rollout_kernel,
     rollout_verdicts_kernel,
@@ -148,6 +149,7 @@ _CHECK_INPUTS = (
         (stoppable_kernel, (np.zeros((3, 3), np.float32), np.zeros((3, 3)), np.zeros((3, 3)), 1, 0.02, 1.0, 1.0, 1.0, 1.0)),
         (stop_reach_kernel, (np.zeros((3, 3), np.float32), np.zeros((3, 3)), np.zeros((3, 3)), 1, 0.02, 1.0, 1.0, 1.0, 1.0)),
         (route_search_kernel, (np.ones((2, 2)), 0, 0, 1, np.zeros(2), 0.1)),
+        (grow_cells_kernel, (np.zeros(1), np.zeros(1), 2, 2, 0.1, 0.4)),
         (depth_policy_kernel, (np.zeros((2, 2)), 0.1, 12.0)),
         (hole_work_kernel, (np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),
         (hole_fill_kernel, (np.zeros((2, 2), np.float32), np.zeros((2, 2)), np.zeros((2, 2), np.float32), 1.0)),

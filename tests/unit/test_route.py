@@ -207,3 +207,21 @@ def test_the_compiled_search_finds_a_shortest_way_out_through_the_plane(seed) ->
         steps = np.hypot(np.diff(i), np.diff(j))
         assert np.all((steps == 1.0) | (steps == math.sqrt(2.0)))
         assert float(np.sum(steps) * cell + exit_cost[i[-1]]) == pytest.approx(total, rel=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_seen_cells_grow_by_the_inflation_as_the_distance_transform_says(seed) -> None:
+    from scipy import ndimage
+
+    from app.planning.kernels import grow_cells_kernel
+
+    rng = np.random.default_rng(seed)
+    ny, nx, cell = int(rng.integers(1, 50)), int(rng.integers(1, 80)), float(rng.choice([0.1, 0.05, 0.25]))
+    occ = rng.random((ny, nx)) < rng.choice([0.002, 0.02, 0.2])
+    occ[rng.integers(0, ny), rng.integers(0, nx)] = True
+    ii, jj = np.nonzero(occ)
+    # radii on the boundary of an offset (sqrt 5 and 4 cells exactly), and between
+    for radius in (math.sqrt(5.0) * cell, 4.0 * cell, float(rng.uniform(0.05, 1.0)), 1e-3):
+        want = ndimage.distance_transform_edt(~occ) * cell < radius
+        got = grow_cells_kernel(ii.astype(np.int64), jj.astype(np.int64), ny, nx, cell, radius)
+        np.testing.assert_array_equal(got, want)
