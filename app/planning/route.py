@@ -233,7 +233,8 @@ def find_route(
         _, (ni, nj) = ndimage.distance_transform_edt(blocked, return_indices=True)
         si, sj = int(ni[si, sj]), int(nj[si, sj])
     # the goal plane: the first column whose centre is at or past x_g, left from
-    # each free cell at its lateral cost
+    # each free cell at its lateral cost (at least 1e-9, as when those cells were
+    # joined by edges of a sparse matrix, where a zero weight is no edge)
     jg = min(max(int(math.ceil((g[0] - x0) / c - 0.5)), 0), nx - 1)
     yc = y0 + (np.arange(ny) + 0.5) * c
     exit_cost = np.where(free[:, jg], 1e-9 + cfg.lateral_weight * np.abs(yc - g[1]), np.inf)
