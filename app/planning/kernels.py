@@ -2,18 +2,21 @@
 
 The saturated rollout, the heading profile and the trail are scalar recurrences
 (each sample depends on the one before), so numpy cannot vectorise them; in the
-interpreter the rollout cost about 6 us a sample, the largest part of a plan cycle.
-The check of :func:`app.planning.patches.check_rollouts` (the shields, the near
-field, the memory's distances and the verdicts, :func:`check_rollouts_kernel`) is
-one pass, where about twenty array operations cost a few microseconds each
-whatever their size; :func:`seen_add_kernel` merges a frame's returns into the
-seen map, :func:`grow_cells_kernel` grows its cells by the route's inflation and
-:func:`route_search_kernel` is the route's A* search over them. All are compiled ahead of their first call (the signatures are given,
+interpreter the rollout cost about 6 us a sample, the largest part of a plan
+cycle. The check of :func:`app.planning.patches.check_rollouts` (the shields, the
+near field, the memory's distances and the verdicts,
+:func:`check_rollouts_kernel`) is one pass, where about twenty array operations
+cost a few microseconds each whatever their size; :func:`seen_add_kernel` merges a
+frame's returns into the seen map, :func:`grow_cells_kernel` grows its cells by
+the route's inflation and :func:`route_search_kernel` is the route's A* search
+over them. All are compiled ahead of their first call (the signatures are given,
 and the machine code is cached beside the module), allocate only their outputs and
 a few scratch arrays, and release the GIL, so the setpoint streamer's thread runs
 while they do. The arithmetic is the interpreter's, operation for operation: IEEE
 double precision with no reassociation or fused multiply-add (numba's default), so
-the results are the same floats the Python loops gave.
+the results are the same floats the Python loops gave. The route search replaced
+scipy's Dijkstra, not a Python loop: its routes are as short, but of several
+equally short ones it may take another.
 
 Inputs are checked by the callers (:meth:`app.planning.patches.RolloutEngine.rollout`,
 :func:`app.planning.patches.follow_yaw`, :func:`app.planning.patches.check_rollouts`);
