@@ -67,13 +67,14 @@ The tilted, pixel-varying comparison ``D(r) > z_T(r)`` is rewritten exactly as o
 threshold per shield: the shield is the plane ``x = x_s`` of F_S, and the ray of pixel r
 reaches x ``p_WC_x + D(r) g(r)`` in F_S (``g`` the F_S-x component of the ray), so the
 pixel is clear iff that reach exceeds ``x_s`` (see :class:`PreparedFrame`). Per frame
-(:meth:`CollisionChecker.prepare`, about 0.6 ms at 640x360): the reach image, a 2-D
-sparse table of its minima over ``block_px`` blocks and 1-D sparse tables over each
-row's blocks of 8 pixels.
+(:meth:`CollisionChecker.prepare`): the reach image, a 2-D sparse table of its
+minima over the near-square runs of its ``block_px`` blocks, and 1-D sparse tables
+over each row's blocks of 8 pixels.
 Per shield, in one compiled pass over the N points (:mod:`app.perception.kernels`):
 
-1. an O(1) certificate: FREE when the minimum over the blocks covering the quad's
-   bounding box clears the threshold;
+1. a certificate from four look-ups (a few more for a box far from square): FREE
+   when the minimum over the blocks covering the quad's bounding box clears the
+   threshold;
 2. the rest row by row, each pixel row of the quad being one interval of pixel centres
    whose minimum is two look-ups and the few pixels at its ends short of whole
    blocks (stopping at the first row that proves COLLISION);
@@ -468,9 +469,10 @@ class PreparedFrame:
         Camera origin in F_S, metres.
     block_px : int
         Side of the blocks of the 2-D sparse table.
-    table : (LY, LX, Hb, Wb) float32
-        ``table[ky, kx, i, j]``: minimum of ``reach_m`` over blocks
-        ``[i, i + 2**ky) x [j, j + 2**kx)``.
+    table : (LY, 3, Hb, Wb) float32
+        ``table[ky, kx - ky + 1, i, j]``: minimum of ``reach_m`` over blocks
+        ``[i, i + 2**ky) x [j, j + 2**kx)`` for ``|ky - kx| <= 1``
+        (:func:`~app.perception.kernels.block_min` reads it). 1.2 MB at 640x360.
     row_table : (LR, Wr, H) float32
         ``row_table[k, c, i]``: minimum of ``reach_m[i]`` over its blocks ``c .. c +
         2**k - 1`` of ``ROW_BLOCK_PX`` (8) pixels, column-major for memory locality

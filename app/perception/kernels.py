@@ -27,7 +27,8 @@ stages documented in :mod:`app.perception.collision`:
 1. the view volume: OUT_OF_VIEW unless all four projected corners are in the image
    and within the trusted range of optical depth;
 2. FREE when the minimum of the reach image over the blocks covering the quad's
-   bounding box clears the shield's threshold (one look-up in the 2-D sparse table);
+   bounding box clears the shield's threshold (four look-ups in the 2-D sparse table
+   for a box of near-square blocks, :func:`block_min`);
 3. row by row: each pixel row of the quad is one interval of pixel centres (grown by
    the pixel margin for the outer set, shrunk for the inner one), whose minimum the
    row tables give in two look-ups; it stops at the first row that proves COLLISION;
@@ -62,6 +63,7 @@ __all__ = [
     "CHECK_INPUT_TYPES",
     "ROW_BLOCK_PX",
     "row_min",
+    "block_min",
     "check_into",
     "check_rows",
     "escape_pick_kernel",
@@ -145,7 +147,8 @@ def cover_extent(h, l, psi_x, psi, r):  # type: ignore[no-untyped-def]
     return lo, hi
 
 
-# pixels a block of the row tables (:func:`reach_tables_kernel`, :func:`row_min`)
+# pixels a block of the row tables (:func:`reach_tables_kernel`, whose tournament has
+# three rounds, and :func:`row_min`)
 ROW_BLOCK_PX = 8
 
 
@@ -171,6 +174,48 @@ def row_min(reach, row_table, log2, i, j0, j1):  # type: ignore[no-untyped-def]
         m = min(m, reach[i, j])
     k = log2[b1 - b0 - 1]
     return min(m, row_table[k, b0 + 1, i], row_table[k, b1 - (1 << k), i])
+
+
+@numba.njit(cache=True, nogil=True)
+def block_min(table, log2, bi0, bi1, bj0, bj1):  # type: ignore[no-untyped-def]
+    """Minimum of the reach image over the blocks ``[bi0, bi1] x [bj0, bj1]``, from the 2-D table of :func:`reach_tables_kernel`.
+
+    The table holds the runs of ``2**ky`` by ``2**kx`` blocks with ``|ky - kx| <= 1``
+    (``table[ky, kx - ky + 1]``). A rectangle of such a shape is four look-ups at its
+    corners; a longer one is walked along its long side with the run of ``2**(k + 1)``
+    by ``2**k`` blocks of its short side, the last step flush with its end. Every run
+    read lies inside the rectangle, so the minimum is of exactly its blocks.
+    """
+    ky = log2[bi1 - bi0 + 1]
+    kx = log2[bj1 - bj0 + 1]
+    if kx - ky > 1:
+        # wide: runs of 2**ky rows by 2**(ky + 1) columns, stepped along the columns
+        w = 1 << (ky + 1)
+        i1s = bi1 - (1 << ky) + 1
+        m = np.float32(np.inf)
+        s = bj0
+        while True:
+            s = min(s, bj1 - w + 1)
+            m = min(m, min(table[ky, 2, bi0, s], table[ky, 2, i1s, s]))
+            if s == bj1 - w + 1:
+                return m
+            s += w
+    if ky - kx > 1:
+        # tall: runs of 2**(kx + 1) rows by 2**kx columns, stepped along the rows
+        h = 1 << (kx + 1)
+        j1s = bj1 - (1 << kx) + 1
+        m = np.float32(np.inf)
+        s = bi0
+        while True:
+            s = min(s, bi1 - h + 1)
+            m = min(m, min(table[kx + 1, 0, s, bj0], table[kx + 1, 0, s, j1s]))
+            if s == bi1 - h + 1:
+                return m
+            s += h
+    d = kx - ky + 1
+    i1s = bi1 - (1 << ky) + 1
+    j1s = bj1 - (1 << kx) + 1
+    return min(min(table[ky, d, bi0, bj0], table[ky, d, bi0, j1s]), min(table[ky, d, i1s, bj0], table[ky, d, i1s, j1s]))
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -257,16 +302,7 @@ def check_rows(q_W, rows, prm, table, row_table, reach, depth, x_r, y_r, log2, b
             thr_hi = thr * (1.0 + rel_eps)
             thr_lo = thr * (1.0 - rel_eps)
             # 2. FREE on the blocks covering the bounding box
-            bi0, bi1 = i0 // block_px, i1 // block_px
-            bj0, bj1 = j0 // block_px, j1 // block_px
-            ky = log2[bi1 - bi0 + 1]
-            kx = log2[bj1 - bj0 + 1]
-            bi1s = bi1 - (1 << ky) + 1
-            bj1s = bj1 - (1 << kx) + 1
-            mn = min(
-                min(table[ky, kx, bi0, bj0], table[ky, kx, bi0, bj1s]),
-                min(table[ky, kx, bi1s, bj0], table[ky, kx, bi1s, bj1s]),
-            )
+            mn = block_min(table, log2, i0 // block_px, i1 // block_px, j0 // block_px, j1 // block_px)
             if mn > thr_hi:
                 out[m] = _FREE
                 continue
@@ -618,12 +654,19 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
     """The per-frame arrays of :meth:`app.perception.collision.CollisionChecker.prepare`.
 
     ``reach = float32(d_eff * g)`` with ``g = g_x x_r[j] + (g_y y_r[i] + g_0)``,
-    -inf where not g > 0; the 2-D sparse table (ly, lx, Hb, Wb) of its minima over
-    ``block_px`` blocks (the border beyond the image +inf) and the column-major row
-    tables (lr, Wr, H): the minima of each row's runs of ``2**k`` blocks of
-    :data:`ROW_BLOCK_PX` pixels (a row's last block may be short), for
-    :func:`row_min`; +inf where a run passes the row's end. The same floats as the
-    array expressions they replace: one product and one rounding a pixel, and minima.
+    -inf where not g > 0; the 2-D sparse table (ly, 3, Hb, Wb) of its minima over the
+    runs of ``2**ky`` by ``2**kx`` blocks of ``block_px`` pixels with ``|ky - kx| <=
+    1``, at ``[ky, kx - ky + 1]`` (the border beyond the image +inf), for
+    :func:`block_min`; and the column-major row tables (lr, Wr, H): the minima of each
+    row's runs of ``2**k`` blocks of :data:`ROW_BLOCK_PX` pixels (a row's last block may
+    be short), for :func:`row_min`; +inf where a run passes the row's end. The same
+    floats as the array expressions they replace: one product and one rounding a
+    pixel, and minima (each the leftmost of a tie, as a scan keeps it; ``d_eff``,
+    :func:`~app.perception.collision.effective_depth`'s, holds no NaN).
+
+    The 2-D table holds only the near-square runs a shield's box mostly needs:
+    all ly x lx shapes were 3.2 MB a frame at 640x360, whose writing was most of
+    the frame's preparation; these are 1.2 MB.
     """
     H, W = d_eff.shape
     reach = np.empty((H, W), dtype=np.float32)
@@ -636,8 +679,11 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
             reach[i, j] = r if g > 0.0 else ninf
     b = block_px
     hb, wb = (H + b - 1) // b, (W + b - 1) // b
-    # every entry is written once: a run of blocks that passes the border is +inf
-    table = np.empty((ly, lx, hb, wb), dtype=np.float32)
+    # the minima over the runs of 2**ky by 2**kx blocks with |ky - kx| <= 1, at
+    # table[ky, kx - ky + 1] (what block_min reads), the blocks beyond the border +inf;
+    # a shape outside 0 <= kx < lx is +inf throughout: every entry is written once
+    table = np.empty((ly, 3, hb, wb), dtype=np.float32)
+    pinf = np.float32(np.inf)
     # a block row's column minima first (a pass along each pixel row, which the
     # compiler vectorises), then each block's minimum of them
     col = np.empty(W, dtype=np.float32)
@@ -655,32 +701,56 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
             for j in range(j0 + 1, min(j0 + b, W)):
                 v = col[j]
                 m = v if v < m else m
-            table[0, 0, bi, bj] = m
-    for kx in range(1, lx):
-        s = 1 << (kx - 1)
-        for bi in range(hb):
-            for bj in range(wb - s):
-                table[0, kx, bi, bj] = min(table[0, kx - 1, bi, bj], table[0, kx - 1, bi, bj + s])
-            for bj in range(max(wb - s, 0), wb):
-                table[0, kx, bi, bj] = np.inf
-    for ky in range(1, ly):
-        s = 1 << (ky - 1)
-        for kx in range(lx):
-            for bi in range(hb - s):
-                for bj in range(wb):
-                    table[ky, kx, bi, bj] = min(table[ky - 1, kx, bi, bj], table[ky - 1, kx, bi + s, bj])
-            for bi in range(max(hb - s, 0), hb):
-                for bj in range(wb):
-                    table[ky, kx, bi, bj] = np.inf
+            table[0, 1, bi, bj] = m
+    for ky in range(ly):
+        for d in range(3):
+            kx = ky - 1 + d
+            if kx < 0 or kx >= lx:
+                table[ky, d] = pinf  # no such runs
+            elif ky == 0 and kx == 0:
+                continue  # the blocks themselves (above)
+            elif d == 2:
+                # from the runs half as wide, (ky, kx - 1) at table[ky, 1]
+                s = 1 << (kx - 1)
+                for bi in range(hb):
+                    for bj in range(wb - s):
+                        table[ky, 2, bi, bj] = min(table[ky, 1, bi, bj], table[ky, 1, bi, bj + s])
+                    for bj in range(max(wb - s, 0), wb):
+                        table[ky, 2, bi, bj] = table[ky, 1, bi, bj]
+            else:
+                # from the runs half as tall, (ky - 1, kx) at table[ky - 1, d + 1]
+                s = 1 << (ky - 1)
+                for bi in range(hb - s):
+                    for bj in range(wb):
+                        table[ky, d, bi, bj] = min(table[ky - 1, d + 1, bi, bj], table[ky - 1, d + 1, bi + s, bj])
+                for bi in range(max(hb - s, 0), hb):
+                    for bj in range(wb):
+                        table[ky, d, bi, bj] = table[ky - 1, d + 1, bi, bj]
     rb = ROW_BLOCK_PX
     nb = (W + rb - 1) // rb
     rows = np.empty((lr, nb, H), dtype=np.float32)
+    # each row's blocks by a tournament of pairs in three rounds (ROW_BLOCK_PX is 8),
+    # contiguous, which the compiler vectorises: the left of a tie wins, so each
+    # block's minimum is the pixel a scan from its left would keep
+    nf = W // rb
+    half = np.empty(4 * nf, dtype=np.float32)
+    quarter = np.empty(2 * nf, dtype=np.float32)
     for i in range(H):
-        for c in range(nb):
-            m = np.float32(np.inf)
-            for j in range(c * rb, min(c * rb + rb, W)):
-                if reach[i, j] < m:
-                    m = reach[i, j]
+        r = reach[i]
+        for j in range(4 * nf):
+            x, y = r[2 * j], r[2 * j + 1]
+            half[j] = y if y < x else x
+        for j in range(2 * nf):
+            x, y = half[2 * j], half[2 * j + 1]
+            quarter[j] = y if y < x else x
+        for c in range(nf):
+            x, y = quarter[2 * c], quarter[2 * c + 1]
+            rows[0, c, i] = y if y < x else x
+        for c in range(nf, nb):  # a short last block
+            m = pinf
+            for j in range(c * rb, W):
+                v = r[j]
+                m = v if v < m else m
             rows[0, c, i] = m
     for k in range(1, lr):
         s = 1 << (k - 1)

@@ -13,6 +13,7 @@ from app.config import CameraConfig, LimitsConfig, PlannerConfig, ShieldConfig
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionChecker
 from app.perception.kernels import (
+    block_min,
     block_points_kernel,
     block_returns_kernel,
     cell_keys_kernel,
@@ -199,6 +200,62 @@ def test_a_row_minimum_from_the_row_tables_is_the_minimum_of_the_pixels(shape) -
         for j0 in range(w):
             for j1 in range(j0, w):
                 assert row_min(reach, rows, log2, i, j0, j1) == reach[i, j0 : j1 + 1].min()
+
+
+def _reach_tables(shape, block, seed):
+    h, w = shape
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(0.2, 12.0, shape).astype(np.float32)
+    d[rng.random(shape) < 0.2] = np.inf
+    d[rng.random(shape) < 0.05] = 0.0
+    x_r, y_r = rng.normal(0.0, 0.5, w), rng.normal(0.0, 0.5, h)
+    hb, wb = -(-h // block), -(-w // block)
+    ly, lx = int(np.log2(hb)) + 1, int(np.log2(wb)) + 1
+    lr = int(np.log2(-(-w // ROW_BLOCK_PX))) + 1
+    reach, table, rows = reach_tables_kernel(d, x_r, y_r, 0.2, -0.1, 0.05, block, ly, lx, lr)
+    # each block's minimum, the border beyond the image +inf
+    blocks = np.full((hb, wb), np.inf, dtype=np.float32)
+    for bi in range(hb):
+        for bj in range(wb):
+            blocks[bi, bj] = reach[bi * block : (bi + 1) * block, bj * block : (bj + 1) * block].min()
+    return reach, table, blocks, ly, lx
+
+
+@pytest.mark.parametrize("shape, block", [((36, 64), 4), ((13, 50), 3), ((50, 9), 2), ((7, 7), 4), ((90, 160), 4)])
+def test_the_2d_table_holds_the_minima_of_its_near_square_runs_and_nothing_else(shape, block) -> None:
+    reach, table, blocks, ly, lx = _reach_tables(shape, block, sum(shape))
+    hb, wb = blocks.shape
+    assert table.shape == (ly, 3, hb, wb)
+    assert np.isneginf(reach).any() and np.isfinite(reach).any()
+    padded = np.full((2 * hb, 2 * wb), np.inf, dtype=np.float32)
+    padded[:hb, :wb] = blocks
+    for ky in range(ly):
+        for d in range(3):
+            kx = ky - 1 + d
+            if not 0 <= kx < lx:
+                assert np.isposinf(table[ky, d]).all()
+                continue
+            for bi in range(hb):
+                for bj in range(wb):
+                    want = padded[bi : bi + (1 << ky), bj : bj + (1 << kx)].min()
+                    assert table[ky, d, bi, bj] == want, (ky, kx, bi, bj)
+
+
+@pytest.mark.parametrize("shape, block", [((36, 64), 4), ((13, 50), 3), ((50, 9), 2), ((90, 160), 4)])
+def test_a_block_minimum_from_the_2d_table_is_the_minimum_over_the_blocks(shape, block) -> None:
+    # every rectangle of blocks: square, wide and tall ones far from square (walked
+    # in steps), single rows and columns, and those ending at the border
+    reach, table, blocks, _, _ = _reach_tables(shape, block, 7 * sum(shape))
+    hb, wb = blocks.shape
+    log2 = np.zeros(max(shape) + 1, dtype=np.int64)
+    log2[1:] = np.floor(np.log2(np.arange(1, max(shape) + 1)))
+    step = 1 if hb * wb <= 900 else 7
+    for bi0 in range(0, hb, step):
+        for bi1 in range(bi0, hb):
+            for bj0 in range(0, wb, step):
+                for bj1 in range(bj0, wb, 1 if step == 1 else 3):
+                    got = block_min(table, log2, bi0, bi1, bj0, bj1)
+                    assert got == blocks[bi0 : bi1 + 1, bj0 : bj1 + 1].min(), (bi0, bi1, bj0, bj1)
 
 
 def test_block_points_are_the_block_rays_turned_and_moved_into_the_world() -> None:
