@@ -767,8 +767,8 @@ class View:
     checker : CollisionChecker
         The checker that prepared it; a view is used only with the same one.
     inputs : tuple
-        Its :meth:`CollisionChecker.kernel_inputs`: about 5.9 MB at 640x360 (the
-        reach image, its tables and the depth), 1.2 MB at 320x180.
+        Its :meth:`CollisionChecker.kernel_inputs`: about 3.9 MB at 640x360 (the
+        reach image, its tables and the depth), 0.9 MB at 320x180.
     """
 
     stamp_s: float
