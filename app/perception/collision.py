@@ -67,13 +67,13 @@ The tilted, pixel-varying comparison ``D(r) > z_T(r)`` is rewritten exactly as o
 threshold per shield: the shield is the plane ``x = x_s`` of F_S, and the ray of pixel r
 reaches x ``p_WC_x + D(r) g(r)`` in F_S (``g`` the F_S-x component of the ray), so the
 pixel is clear iff that reach exceeds ``x_s`` (see :class:`PreparedFrame`). Per frame
-(:meth:`CollisionChecker.prepare`): the reach image, a 2-D sparse table of its
-minima over the near-square runs of its ``block_px`` blocks, and 1-D sparse tables
-over each row's blocks of 8 pixels.
+(:meth:`CollisionChecker.prepare`, one pass over the image): the reach image, a 2-D
+sparse table of its minima over the square runs of its ``block_px`` blocks, and 1-D
+sparse tables over each row's blocks of 8 pixels.
 Per shield, in one compiled pass over the N points (:mod:`app.perception.kernels`):
 
-1. a certificate from four look-ups (a few more for a box far from square): FREE
-   when the minimum over the blocks covering the quad's bounding box clears the
+1. a certificate from four look-ups (a few more for a box that is not square):
+   FREE when the minimum over the blocks covering the quad's bounding box clears the
    threshold;
 2. the rest row by row, each pixel row of the quad being one interval of pixel centres
    whose minimum is two look-ups and the few pixels at its ends short of whole
@@ -469,10 +469,10 @@ class PreparedFrame:
         Camera origin in F_S, metres.
     block_px : int
         Side of the blocks of the 2-D sparse table.
-    table : (LY, 3, Hb, Wb) float32
-        ``table[ky, kx - ky + 1, i, j]``: minimum of ``reach_m`` over blocks
-        ``[i, i + 2**ky) x [j, j + 2**kx)`` for ``|ky - kx| <= 1``
-        (:func:`~app.perception.kernels.block_min` reads it). 1.2 MB at 640x360.
+    table : (L, Hb, Wb) float32
+        ``table[k, i, j]``: minimum of ``reach_m`` over the square of blocks
+        ``[i, i + 2**k) x [j, j + 2**k)`` (:func:`~app.perception.kernels.block_min`
+        reads it). 0.4 MB at 640x360.
     row_table : (LR, Wr, H) float32
         ``row_table[k, c, i]``: minimum of ``reach_m[i]`` over its blocks ``c .. c +
         2**k - 1`` of ``ROW_BLOCK_PX`` (8) pixels, column-major for memory locality
@@ -525,7 +525,7 @@ class CollisionChecker:
     Per shield, in a compiled loop (:mod:`app.perception.kernels`), three stages
     decide, each exact:
 
-    1. a certificate on the 2-D block table (O(1)): FREE when the minimum of
+    1. a certificate on the 2-D block table (a few look-ups): FREE when the minimum of
        ``reach_m`` over the blocks covering the quad's bounding box exceeds the
        shield's threshold;
     2. the rest row by row: each pixel row of the quad is one interval of pixel
@@ -767,8 +767,8 @@ class View:
     checker : CollisionChecker
         The checker that prepared it; a view is used only with the same one.
     inputs : tuple
-        Its :meth:`CollisionChecker.kernel_inputs`: about 3.9 MB at 640x360 (the
-        reach image, its tables and the depth), 0.9 MB at 320x180.
+        Its :meth:`CollisionChecker.kernel_inputs`: about 3.1 MB at 640x360 (the
+        reach image, its tables and the depth), 0.7 MB at 320x180.
     """
 
     stamp_s: float

@@ -27,8 +27,8 @@ stages documented in :mod:`app.perception.collision`:
 1. the view volume: OUT_OF_VIEW unless all four projected corners are in the image
    and within the trusted range of optical depth;
 2. FREE when the minimum of the reach image over the blocks covering the quad's
-   bounding box clears the shield's threshold (four look-ups in the 2-D sparse table
-   for a box of near-square blocks, :func:`block_min`);
+   bounding box clears the shield's threshold (a few look-ups in the 2-D sparse
+   table of square runs, :func:`block_min`);
 3. row by row: each pixel row of the quad is one interval of pixel centres (grown by
    the pixel margin for the outer set, shrunk for the inner one), whose minimum the
    row tables give in two look-ups; it stops at the first row that proves COLLISION;
@@ -108,7 +108,7 @@ def _in(dtype: types.Type, ndim: int) -> types.Array:
 # frame's parameters, tables, reach image and depth, the pixel coordinates, log2, the block side)
 CHECK_INPUT_TYPES = (
     _in(float64, 1),
-    _in(float32, 4),
+    _in(float32, 3),
     _in(float32, 3),
     _in(float32, 2),
     _in(float32, 2),
@@ -180,42 +180,32 @@ def row_min(reach, row_table, log2, i, j0, j1):  # type: ignore[no-untyped-def]
 def block_min(table, log2, bi0, bi1, bj0, bj1):  # type: ignore[no-untyped-def]
     """Minimum of the reach image over the blocks ``[bi0, bi1] x [bj0, bj1]``, from the 2-D table of :func:`reach_tables_kernel`.
 
-    The table holds the runs of ``2**ky`` by ``2**kx`` blocks with ``|ky - kx| <= 1``
-    (``table[ky, kx - ky + 1]``). A rectangle of such a shape is four look-ups at its
-    corners; a longer one is walked along its long side with the run of ``2**(k + 1)``
-    by ``2**k`` blocks of its short side, the last step flush with its end. Every run
-    read lies inside the rectangle, so the minimum is of exactly its blocks.
+    The table holds the square runs, ``table[k]`` of ``2**k`` by ``2**k`` blocks. The
+    runs of the rectangle's short side, ``2**k`` with k its floor(log2), are read at
+    both ends of that side and along the long one, stepped by their own length, the
+    last step flush with its end: four look-ups for a square, about twice the long
+    side over the short one for another. Every run read lies inside the rectangle,
+    so the minimum is of exactly its blocks.
     """
     ky = log2[bi1 - bi0 + 1]
     kx = log2[bj1 - bj0 + 1]
-    if kx - ky > 1:
-        # wide: runs of 2**ky rows by 2**(ky + 1) columns, stepped along the columns
-        w = 1 << (ky + 1)
-        i1s = bi1 - (1 << ky) + 1
-        m = np.float32(np.inf)
-        s = bj0
-        while True:
-            s = min(s, bj1 - w + 1)
-            m = min(m, min(table[ky, 2, bi0, s], table[ky, 2, i1s, s]))
-            if s == bj1 - w + 1:
-                return m
-            s += w
-    if ky - kx > 1:
-        # tall: runs of 2**(kx + 1) rows by 2**kx columns, stepped along the rows
-        h = 1 << (kx + 1)
-        j1s = bj1 - (1 << kx) + 1
-        m = np.float32(np.inf)
-        s = bi0
-        while True:
-            s = min(s, bi1 - h + 1)
-            m = min(m, min(table[kx + 1, 0, s, bj0], table[kx + 1, 0, s, j1s]))
-            if s == bi1 - h + 1:
-                return m
-            s += h
-    d = kx - ky + 1
-    i1s = bi1 - (1 << ky) + 1
-    j1s = bj1 - (1 << kx) + 1
-    return min(min(table[ky, d, bi0, bj0], table[ky, d, bi0, j1s]), min(table[ky, d, i1s, bj0], table[ky, d, i1s, j1s]))
+    k = min(ky, kx)
+    w = 1 << k
+    if kx > ky:
+        # wide: along the columns, at the first and last rows' runs
+        i1s = bi1 - w + 1
+        last = bj1 - w + 1
+        m = min(table[k, bi0, last], table[k, i1s, last])
+        for s in range(bj0, last, w):
+            m = min(m, min(table[k, bi0, s], table[k, i1s, s]))
+        return m
+    # tall (or square): along the rows, at the first and last columns' runs
+    j1s = bj1 - w + 1
+    last = bi1 - w + 1
+    m = min(table[k, last, bj0], table[k, last, j1s])
+    for s in range(bi0, last, w):
+        m = min(m, min(table[k, s, bj0], table[k, s, j1s]))
+    return m
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -644,7 +634,7 @@ def hole_fill_kernel(out, work, filled, far):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(
-    types.Tuple((float32[:, ::1], float32[:, :, :, ::1], float32[:, :, ::1]))(
+    types.Tuple((float32[:, ::1], float32[:, :, ::1], float32[:, :, ::1]))(
         _in(float32, 2), _in(float64, 1), _in(float64, 1), float64, float64, float64, int64, int64, int64, int64
     ),
     cache=True,
@@ -654,89 +644,49 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
     """The per-frame arrays of :meth:`app.perception.collision.CollisionChecker.prepare`.
 
     ``reach = float32(d_eff * g)`` with ``g = g_x x_r[j] + (g_y y_r[i] + g_0)``,
-    -inf where not g > 0; the 2-D sparse table (ly, 3, Hb, Wb) of its minima over the
-    runs of ``2**ky`` by ``2**kx`` blocks of ``block_px`` pixels with ``|ky - kx| <=
-    1``, at ``[ky, kx - ky + 1]`` (the border beyond the image +inf), for
-    :func:`block_min`; and the column-major row tables (lr, Wr, H): the minima of each
-    row's runs of ``2**k`` blocks of :data:`ROW_BLOCK_PX` pixels (a row's last block may
-    be short), for :func:`row_min`; +inf where a run passes the row's end. The same
-    floats as the array expressions they replace: one product and one rounding a
-    pixel, and minima (each the leftmost of a tie, as a scan keeps it; ``d_eff``,
+    -inf where not g > 0; the 2-D sparse table (min(ly, lx), Hb, Wb) of its minima
+    over the square runs of ``2**k`` by ``2**k`` blocks of ``block_px`` pixels (the
+    border beyond the image +inf), for :func:`block_min`; and the column-major row
+    tables (lr, Wr, H): the minima of each row's runs of ``2**k`` blocks of
+    :data:`ROW_BLOCK_PX` pixels (a row's last block may be short), for
+    :func:`row_min`; +inf where a run passes the row's end. The same floats as the
+    array expressions they replace: one product and one rounding a pixel, and minima
+    (each the leftmost of a tie, as a scan keeps it; ``d_eff``,
     :func:`~app.perception.collision.effective_depth`'s, holds no NaN).
 
-    The 2-D table holds only the near-square runs a shield's box mostly needs:
-    all ly x lx shapes were 3.2 MB a frame at 640x360, whose writing was most of
-    the frame's preparation; these are 1.2 MB.
+    Every run shape of the 2-D table (ly x lx of them) was 3.2 MB a frame at 640x360,
+    and writing it was most of the frame's preparation; the squares are 0.4 MB. The
+    image is read in one pass, a pixel row at a time.
     """
     H, W = d_eff.shape
     reach = np.empty((H, W), dtype=np.float32)
     ninf = np.float32(-np.inf)
-    for i in range(H):
-        gi = g_y * y_r[i] + g_0
-        for j in range(W):
-            g = g_x * x_r[j] + gi
-            r = np.float32(float64(d_eff[i, j]) * g)
-            reach[i, j] = r if g > 0.0 else ninf
+    pinf = np.float32(np.inf)
     b = block_px
     hb, wb = (H + b - 1) // b, (W + b - 1) // b
-    # the minima over the runs of 2**ky by 2**kx blocks with |ky - kx| <= 1, at
-    # table[ky, kx - ky + 1] (what block_min reads), the blocks beyond the border +inf;
-    # a shape outside 0 <= kx < lx is +inf throughout: every entry is written once
-    table = np.empty((ly, 3, hb, wb), dtype=np.float32)
-    pinf = np.float32(np.inf)
-    # a block row's column minima first (a pass along each pixel row, which the
-    # compiler vectorises), then each block's minimum of them
-    col = np.empty(W, dtype=np.float32)
-    for bi in range(hb):
-        i0 = bi * b
-        for j in range(W):
-            col[j] = reach[i0, j]
-        for i in range(i0 + 1, min(i0 + b, H)):
-            for j in range(W):
-                v = reach[i, j]
-                col[j] = v if v < col[j] else col[j]
-        for bj in range(wb):
-            j0 = bj * b
-            m = col[j0]
-            for j in range(j0 + 1, min(j0 + b, W)):
-                v = col[j]
-                m = v if v < m else m
-            table[0, 1, bi, bj] = m
-    for ky in range(ly):
-        for d in range(3):
-            kx = ky - 1 + d
-            if kx < 0 or kx >= lx:
-                table[ky, d] = pinf  # no such runs
-            elif ky == 0 and kx == 0:
-                continue  # the blocks themselves (above)
-            elif d == 2:
-                # from the runs half as wide, (ky, kx - 1) at table[ky, 1]
-                s = 1 << (kx - 1)
-                for bi in range(hb):
-                    for bj in range(wb - s):
-                        table[ky, 2, bi, bj] = min(table[ky, 1, bi, bj], table[ky, 1, bi, bj + s])
-                    for bj in range(max(wb - s, 0), wb):
-                        table[ky, 2, bi, bj] = table[ky, 1, bi, bj]
-            else:
-                # from the runs half as tall, (ky - 1, kx) at table[ky - 1, d + 1]
-                s = 1 << (ky - 1)
-                for bi in range(hb - s):
-                    for bj in range(wb):
-                        table[ky, d, bi, bj] = min(table[ky - 1, d + 1, bi, bj], table[ky - 1, d + 1, bi + s, bj])
-                for bi in range(max(hb - s, 0), hb):
-                    for bj in range(wb):
-                        table[ky, d, bi, bj] = table[ky - 1, d + 1, bi, bj]
+    # the square runs 2**k by 2**k blocks (k < min(ly, lx): every square that fits),
+    # the blocks beyond the border +inf
+    n_sq = min(ly, lx)
+    table = np.empty((n_sq, hb, wb), dtype=np.float32)
     rb = ROW_BLOCK_PX
     nb = (W + rb - 1) // rb
     rows = np.empty((lr, nb, H), dtype=np.float32)
-    # each row's blocks by a tournament of pairs in three rounds (ROW_BLOCK_PX is 8),
-    # contiguous, which the compiler vectorises: the left of a tie wins, so each
-    # block's minimum is the pixel a scan from its left would keep
-    nf = W // rb
+    nf = W // rb  # whole blocks of the row tables
     half = np.empty(4 * nf, dtype=np.float32)
     quarter = np.empty(2 * nf, dtype=np.float32)
+    col = np.empty(W, dtype=np.float32)
+    # one pass over the image, a pixel row at a time while it is in the cache: its
+    # reach, its blocks of the row tables, and its block row's column minima
     for i in range(H):
+        gi = g_y * y_r[i] + g_0
         r = reach[i]
+        for j in range(W):
+            g = g_x * x_r[j] + gi
+            v = np.float32(float64(d_eff[i, j]) * g)
+            r[j] = v if g > 0.0 else ninf
+        # the row's blocks of 8 by a tournament of pairs in three rounds (ROW_BLOCK_PX
+        # is 8), contiguous, which the compiler vectorises: the left of a tie wins, so
+        # each block's minimum is the pixel a scan from its left would keep
         for j in range(4 * nf):
             x, y = r[2 * j], r[2 * j + 1]
             half[j] = y if y < x else x
@@ -752,6 +702,39 @@ def reach_tables_kernel(d_eff, x_r, y_r, g_x, g_y, g_0, block_px, ly, lx, lr):  
                 v = r[j]
                 m = v if v < m else m
             rows[0, c, i] = m
+        if i % b == 0:
+            for j in range(W):
+                col[j] = r[j]
+        else:
+            for j in range(W):
+                v = r[j]
+                col[j] = v if v < col[j] else col[j]
+        if i % b == b - 1 or i == H - 1:
+            # the block row is whole: each block's minimum of its column minima
+            bi = i // b
+            for bj in range(wb):
+                j0 = bj * b
+                m = col[j0]
+                for j in range(j0 + 1, min(j0 + b, W)):
+                    v = col[j]
+                    m = v if v < m else m
+                table[0, bi, bj] = m
+    # each square from the one half its side: twice as wide (a scratch level), then
+    # twice as tall
+    wide = np.empty((hb, wb), dtype=np.float32)
+    for k in range(1, n_sq):
+        s = 1 << (k - 1)
+        for bi in range(hb):
+            for bj in range(wb - s):
+                wide[bi, bj] = min(table[k - 1, bi, bj], table[k - 1, bi, bj + s])
+            for bj in range(max(wb - s, 0), wb):
+                wide[bi, bj] = table[k - 1, bi, bj]
+        for bi in range(hb - s):
+            for bj in range(wb):
+                table[k, bi, bj] = min(wide[bi, bj], wide[bi + s, bj])
+        for bi in range(max(hb - s, 0), hb):
+            for bj in range(wb):
+                table[k, bi, bj] = wide[bi, bj]
     for k in range(1, lr):
         s = 1 << (k - 1)
         for c in range(nb - s):

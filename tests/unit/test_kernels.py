@@ -111,7 +111,7 @@ def test_rollout_verdicts_need_a_checked_free_sample_after_a_blind_run_beside_th
 # what follows the points in a call of check_kernel (and of the loops that check)
 _CHECK_INPUTS = (
     np.zeros(46),
-    np.zeros((1, 1, 1, 1), np.float32),
+    np.zeros((1, 1, 1), np.float32),
     np.zeros((1, 1, 1), np.float32),
     np.zeros((1, 1), np.float32),
     np.zeros((1, 1), np.float32),
@@ -222,29 +222,23 @@ def _reach_tables(shape, block, seed):
 
 
 @pytest.mark.parametrize("shape, block", [((36, 64), 4), ((13, 50), 3), ((50, 9), 2), ((7, 7), 4), ((90, 160), 4)])
-def test_the_2d_table_holds_the_minima_of_its_near_square_runs_and_nothing_else(shape, block) -> None:
+def test_the_2d_table_holds_the_minima_of_its_square_runs(shape, block) -> None:
     reach, table, blocks, ly, lx = _reach_tables(shape, block, sum(shape))
     hb, wb = blocks.shape
-    assert table.shape == (ly, 3, hb, wb)
+    assert table.shape == (min(ly, lx), hb, wb)
     assert np.isneginf(reach).any() and np.isfinite(reach).any()
     padded = np.full((2 * hb, 2 * wb), np.inf, dtype=np.float32)
     padded[:hb, :wb] = blocks
-    for ky in range(ly):
-        for d in range(3):
-            kx = ky - 1 + d
-            if not 0 <= kx < lx:
-                assert np.isposinf(table[ky, d]).all()
-                continue
-            for bi in range(hb):
-                for bj in range(wb):
-                    want = padded[bi : bi + (1 << ky), bj : bj + (1 << kx)].min()
-                    assert table[ky, d, bi, bj] == want, (ky, kx, bi, bj)
+    for k in range(table.shape[0]):
+        for bi in range(hb):
+            for bj in range(wb):
+                assert table[k, bi, bj] == padded[bi : bi + (1 << k), bj : bj + (1 << k)].min(), (k, bi, bj)
 
 
 @pytest.mark.parametrize("shape, block", [((36, 64), 4), ((13, 50), 3), ((50, 9), 2), ((90, 160), 4)])
 def test_a_block_minimum_from_the_2d_table_is_the_minimum_over_the_blocks(shape, block) -> None:
-    # every rectangle of blocks: square, wide and tall ones far from square (walked
-    # in steps), single rows and columns, and those ending at the border
+    # every rectangle of blocks: square, wide and tall ones (walked in steps), single
+    # rows and columns, and those ending at the border
     reach, table, blocks, _, _ = _reach_tables(shape, block, 7 * sum(shape))
     hb, wb = blocks.shape
     log2 = np.zeros(max(shape) + 1, dtype=np.int64)
