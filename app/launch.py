@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, TextIO
 
 from app.config import load_mission, load_world
-from app.errors import DepthpilotError, UsageError
+from app.errors import DepthpilotError, UsageError, VehicleError
 from app.runtime.realtime import DEFAULT_PRIORITY
 
 __all__ = ["RunArgs", "run_command", "SimProcess", "free_port", "planner_placement"]
@@ -250,7 +250,7 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     from app.flightlog.writer import FlightLogWriter
     from app.runtime.depth import DepthRecorder, check_depth_source, open_depth_source
     from app.runtime.supervisor import Supervisor
-    from app.runtime.vehicle import MavsdkVehicle
+    from app.runtime.vehicle import MavsdkVehicle, check_connection_url
 
     from app.runtime.operator import ControlServer, serve_during, server_keys_for
 
@@ -262,8 +262,17 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     control_keys = server_keys_for(operator_cfg)  # before anything starts: bad keys fly nothing
     if args.connect is not None and args.sim_args:
         raise UsageError("simulator options only apply without --connect")
+    # before a simulator starts or a run directory is made
     if args.depth is not None:
-        check_depth_source(args.depth, record=args.record)  # before a simulator starts or a run directory is made
+        check_depth_source(args.depth, record=args.record)
+    needs_depth = cfg.mission in ("square_gates", "obstacle_field")
+    if args.connect is not None:
+        try:
+            check_connection_url(args.connect)
+        except VehicleError as err:
+            raise UsageError(f"--connect: {err}") from err
+        if needs_depth and args.depth is None:
+            raise UsageError(f"mission {cfg.mission} needs a depth source: --depth tcp://HOST:PORT or replay:FILE")
 
     run_dir = Path(args.log_dir) if args.log_dir else _default_run_dir(cfg.mission)
     header = {
@@ -290,7 +299,6 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
             connect = sim.connect_url
             if depth_spec is None:
                 depth_spec = sim.depth_url
-        needs_depth = cfg.mission in ("square_gates", "obstacle_field")
         if needs_depth and depth_spec is None:
             raise UsageError(f"mission {cfg.mission} needs a depth source: --depth tcp://HOST:PORT or replay:FILE")
         recorder = DepthRecorder(run_dir / "depth.rec", source=depth_spec or "") if args.record and depth_spec else None

@@ -49,11 +49,38 @@ from app.frames import flu_to_ned, ned_to_flu, yaw_flu_to_ned_deg
 from app.runtime.realtime import library_threads, make_realtime, native_thread_ids
 from app.state import FlightMode, LandedState, VehicleState
 
-__all__ = ["DEFAULT_URL", "MavsdkVehicle", "R_WB_from_quaternion_ned"]
+__all__ = ["DEFAULT_URL", "MavsdkVehicle", "R_WB_from_quaternion_ned", "check_connection_url"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_URL = "udpin://0.0.0.0:14540"
+
+# the connection URLs MAVSDK accepts: a network one's host and port (the deprecated
+# udp:// may leave its host out), or a serial device and its baud rate
+_NETWORK_SCHEMES = ("udpin", "udpout", "tcpin", "tcpout", "udp", "tcp")
+_SERIAL_SCHEMES = ("serial", "serial_flowcontrol")
+_URL_FORMS = "udpin://HOST:PORT, udpout://HOST:PORT, tcpin://HOST:PORT, tcpout://HOST:PORT or serial://DEVICE[:BAUD]"
+
+
+def check_connection_url(url: str) -> None:
+    """Raise VehicleError unless ``url`` has the form of a MAVSDK connection URL.
+
+    The forms MAVSDK 4 parses (:data:`_URL_FORMS`, and the deprecated ``udp://`` and
+    ``tcp://``), checked without opening anything, so that a command can refuse a
+    typo before it starts a simulator or writes a run directory. MAVSDK itself still
+    decides whether the link opens.
+    """
+    scheme, sep, rest = url.partition("://") if isinstance(url, str) else ("", "", "")
+    ok = False
+    if sep and scheme in _NETWORK_SCHEMES:
+        host, colon, port = rest.rpartition(":")
+        ok = bool(colon) and (bool(host) or scheme == "udp") and port.isdigit() and 0 < int(port) <= 65535
+    elif sep and scheme in _SERIAL_SCHEMES:
+        device, colon, baud = rest.partition(":")
+        named = device.startswith("/") or (device.startswith("COM") and device[3:].isdigit())
+        ok = len(device) > 1 and named and (not colon or baud.isdigit())
+    if not ok:
+        raise VehicleError(f"vehicle connection {url!r}: expected {_URL_FORMS}")
 
 # F_W <-> NED and body FLU <-> FRD are the same axis flip
 _FLIP = np.diag([1.0, -1.0, -1.0])
@@ -153,8 +180,7 @@ class MavsdkVehicle:
         link_timeout_s: float = 1.5,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        if not isinstance(url, str) or "://" not in url:
-            raise VehicleError(f"vehicle connection {url!r}: expected a MAVSDK URL like {DEFAULT_URL}")
+        check_connection_url(url)
         self.url = url
         self.connect_timeout_s = connect_timeout_s
         self.ready_timeout_s = ready_timeout_s

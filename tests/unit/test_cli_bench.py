@@ -159,3 +159,32 @@ def test_recording_a_replayed_depth_source_is_refused_before_a_simulator_starts(
     assert main(["run", "missions/obstacle_field.yaml", "--depth", f"replay:{rec}", "--record", "--log", str(tmp_path / "run")]) == 2
     assert "cannot record a replayed depth source" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    "url",
+    ["foo://bar", "udpin://:14540", "udpin://0.0.0.0", "udpin://0.0.0.0:99999", "udpin://0.0.0.0:abc", "tcpout://host:0", "serial://ttyUSB0", "serial:///dev/ttyUSB0:fast", "0.0.0.0:14540"],
+)
+def test_a_bad_vehicle_url_is_refused_before_anything_starts(url: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / "run"
+    assert main(["run", "missions/figure_eight.yaml", "--connect", url, "--log", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "--connect" in err and "expected udpin://HOST:PORT" in err
+    assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    "url",
+    ["udpin://0.0.0.0:14540", "udpout://127.0.0.1:14580", "tcpin://0.0.0.0:5760", "tcpout://px4.local:5760", "udp://:14540", "tcp://127.0.0.1:5760", "serial:///dev/ttyACM0:921600", "serial_flowcontrol:///dev/ttyUSB0", "serial://COM3:57600"],
+)
+def test_the_vehicle_url_forms_mavsdk_parses_pass_the_check(url: str) -> None:
+    from app.runtime.vehicle import check_connection_url
+
+    check_connection_url(url)
+
+
+def test_an_obstacle_mission_on_a_vehicle_without_a_depth_source_is_refused_before_anything_starts(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / "run"
+    assert main(["run", "missions/obstacle_field.yaml", "--connect", "udpin://0.0.0.0:14540", "--log", str(run_dir)]) == 2
+    assert "needs a depth source" in capsys.readouterr().err
+    assert not run_dir.exists()
