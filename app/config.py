@@ -913,30 +913,42 @@ def _message(err: dict[str, Any]) -> str:
     return msg[0].lower() + msg[1:] if msg else "invalid"
 
 
+def _first_error(exc: ValidationError, data: Any) -> tuple[str, tuple[Any, ...]]:
+    """(message, location in ``data``) of the first error of ``exc``; "(and N more)" when there are more."""
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    loc = _clean_loc(tuple(first.get("loc", ())), data)
+    message = _message(first)
+    # model validators name their field as "field_name: message"
+    named = re.match(r"^([a-z_][a-zA-Z0-9_]*): (.*)$", message)
+    if named and first.get("type") == "value_error":
+        loc = loc + (named.group(1),)
+        message = named.group(2)
+    if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
+        # name the discriminating key (`mission`, `kind`), not just its parent
+        disc = str(first.get("ctx", {}).get("discriminator", "")).strip("'\"")
+        if disc.isidentifier():
+            loc = loc + (disc,)
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return message + more, loc
+
+
+def validation_summary(exc: ValidationError, data: Any) -> str:
+    """One line for the first error of ``exc`` validating ``data``: ``field: message``, as a config error names it."""
+    message, loc = _first_error(exc, data)
+    field = _format_loc(loc)
+    return f"{field}: {message}" if field else message
+
+
 def _validate(model: Any, data: Any, lines: _LineMap) -> Any:
     from pydantic import TypeAdapter
 
     try:
         return TypeAdapter(model).validate_python(data)
     except ValidationError as exc:
-        errors = exc.errors(include_url=False)
-        first = errors[0]
-        loc = _clean_loc(tuple(first.get("loc", ())), data)
-        message = _message(first)
-        # model validators name their field as "field_name: message"
-        named = re.match(r"^([a-z_][a-zA-Z0-9_]*): (.*)$", message)
-        if named and first.get("type") == "value_error":
-            loc = loc + (named.group(1),)
-            message = named.group(2)
-        if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
-            # name the discriminating key (`mission`, `kind`), not just its parent
-            disc = str(first.get("ctx", {}).get("discriminator", "")).strip("'\"")
-            if disc.isidentifier():
-                loc = loc + (disc,)
+        message, loc = _first_error(exc, data)
         path, line = lines.locate(loc)
-        field = _format_loc(loc) or None
-        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        raise ConfigError(message + more, path, line, field) from None
+        raise ConfigError(message, path, line, _format_loc(loc) or None) from None
 
 
 def _resolve_includes(data: Any, lines: _LineMap, base: Path) -> Any:

@@ -39,8 +39,9 @@ from typing import Any, TextIO
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ValidationError
 
-from app.config import EscapeConfig, ObstacleFieldMission, PlannerKind, load_mission
+from app.config import EscapeConfig, ObstacleFieldMission, PlannerKind, load_mission, validation_summary
 from app.errors import UsageError
 from app.perception.camera import DepthFrame
 
@@ -284,8 +285,11 @@ def vary_mission(
     data["world"] = {**data["world"], "random_fields": fields}
     try:
         varied = ObstacleFieldMission.model_validate(data)
-    except ValueError as err:  # pydantic's ValidationError
-        raise UsageError(f"sweep variation of the mission is invalid: {err}") from err
+    except ValidationError as err:
+        what = ", ".join(
+            x for x in (f"--speeds {v_max_m_s:g}" if v_max_m_s is not None else "", f"--densities {density_scale:g}" if density_scale != 1.0 else "") if x
+        )
+        raise UsageError(f"the mission varied by {what or 'its seed'} is invalid: {validation_summary(err, data)}") from None
     rho = n_total / area_total if area_total > 0 else None
     return varied, derive_seed(NOISE_TAG, run_seed), rho
 

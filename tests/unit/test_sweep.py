@@ -132,8 +132,12 @@ def test_speed_sets_v_max_and_scales_a_max_up_to_the_cap(tiny):
 
 def test_a_speed_the_thrust_budget_cannot_hold_is_a_usage_error(tiny):
     # 7 m/s against 1 /s of drag needs 7 m/s^2 of thrust, beyond g tan(35 deg) = 6.87
-    with pytest.raises(UsageError, match="v_max_m_s: cruising at 7 m/s"):
+    with pytest.raises(UsageError, match="v_max_m_s: cruising at 7 m/s") as err:
         vary_mission(tiny, "hybrid", 0, v_max_m_s=7.0)
+    # one line that names the option and the field, without pydantic's own report
+    msg = str(err.value)
+    assert "\n" not in msg and "pydantic" not in msg
+    assert msg.startswith("the mission varied by --speeds 7 is invalid: planner.limits.v_max_m_s: ")
 
 
 def test_a_fast_flight_flies_the_plan_that_was_checked():
