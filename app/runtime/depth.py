@@ -440,6 +440,14 @@ class ReplayDepthSource:
     def stats(self) -> DepthSourceStats:
         return self._core.stats
 
+    def check_header(self) -> None:
+        """Raise the UsageError :meth:`start` would for the file's header, playing nothing."""
+        try:
+            with open(self.path, "rb") as fh:
+                next(read_records(fh, str(self.path)), None)
+        except OSError as err:
+            raise UsageError(f"cannot read depth replay {self.path}: {err.strerror}") from None
+
     async def start(self) -> None:
         """Check the file header and start playing in a background task."""
         if self._task is not None:
@@ -501,13 +509,17 @@ class ReplayDepthSource:
 
 
 def check_depth_source(spec: str, record: bool = False) -> None:
-    """Raise the UsageError :func:`open_depth_source` would for ``spec`` (and ``--record``), opening nothing.
+    """Raise the UsageError :func:`open_depth_source` would for ``spec`` (and ``--record``), connecting nothing.
+
+    A replay's file header is read and checked too.
 
     For a command to refuse a bad source before it starts a simulator or writes a run
     directory: the sources' constructors only check their arguments.
     """
     _refuse_recorded_replay(spec, record)
-    open_depth_source(spec)
+    source = open_depth_source(spec)
+    if isinstance(source, ReplayDepthSource):
+        source.check_header()
 
 
 def _refuse_recorded_replay(spec: str, record: bool) -> None:

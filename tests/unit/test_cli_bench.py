@@ -153,6 +153,17 @@ def test_a_bad_depth_source_is_refused_before_a_simulator_starts(depth: str, mes
     assert not run_dir.exists()
 
 
+@pytest.mark.parametrize("content, message", [(b"not a recording", "bad magic"), (b"", "bad magic")])
+def test_a_replay_that_is_not_a_depth_recording_is_refused_before_a_simulator_starts(content: bytes, message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    rec = tmp_path / "depth.rec"
+    rec.write_bytes(content)
+    run_dir = tmp_path / "run"
+    assert main(["run", "missions/obstacle_field.yaml", "--depth", f"replay:{rec}", "--log", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "starting the built-in simulator" not in err
+    assert not run_dir.exists()
+
+
 def test_recording_a_replayed_depth_source_is_refused_before_a_simulator_starts(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     rec = tmp_path / "depth.rec"
     rec.write_bytes(b"")
