@@ -402,16 +402,19 @@ def _near_depth(camera: CameraModel, shield: ShieldConfig, edges: tuple[float, f
     return float(near)
 
 
-def _view_edges(camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64]) -> tuple[float, float]:
+def _view_edges(
+    camera: CameraModel, shield: ShieldConfig, R_WB: NDArray[np.float64], R_WS: NDArray[np.float64] | None = None
+) -> tuple[float, float]:
     """Angles (horizontal, vertical) of the view's nearer edges from the shield's normal.
 
     The half fields of view less the optical axis' azimuth and elevation against the
-    shield frame's x axis (F_S, :func:`shield_rotation_WS`) at capture. A camera tilted
-    by more than its half field of view sees no shield straight ahead at any depth: a
-    sliver is kept so the bounds stay finite.
+    shield frame's x axis (F_S, :func:`shield_rotation_WS`, or ``R_WS`` when the
+    caller has it) at capture. A camera tilted by more than its half field of view
+    sees no shield straight ahead at any depth: a sliver is kept so the bounds stay
+    finite.
     """
     R_WC, _ = camera.camera_pose_W(R_WB, np.zeros(3))
-    axis_W = shield_rotation_WS(shield, R_WB).T @ R_WC[:, 2]
+    axis_W = (shield_rotation_WS(shield, R_WB) if R_WS is None else R_WS).T @ R_WC[:, 2]
     elevation = abs(math.asin(max(-1.0, min(1.0, float(axis_W[2])))))
     azimuth = abs(math.atan2(float(axis_W[1]), float(axis_W[0])))
     half_h = math.atan((camera.width_px / 2.0) / camera.fx_px)
@@ -618,7 +621,7 @@ class CollisionChecker:
         params[P_PSI : P_PSI + 3] = (sh.psi_x_m, sh.psi_y_m, sh.psi_z_m)
         params[P_CAM : P_CAM + 8] = self._cam_params
         params[P_COVER] = sh.cover_radius_m
-        edges = _view_edges(cam, self.shield, frame.R_WB)
+        edges = _view_edges(cam, self.shield, frame.R_WB, R_WS)
         # the near field's edges: a tilt beyond half the level view's counts as half
         lo_h, lo_v = self._near_edge_floor
         near_edges = (max(edges[0], lo_h), max(edges[1], lo_v))
