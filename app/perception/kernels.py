@@ -183,9 +183,9 @@ def block_min(table, log2, bi0, bi1, bj0, bj1):  # type: ignore[no-untyped-def]
     The table holds the square runs, ``table[k]`` of ``2**k`` by ``2**k`` blocks. The
     runs of the rectangle's short side, ``2**k`` with k its floor(log2), are read at
     both ends of that side and along the long one, stepped by their own length, the
-    last step flush with its end: four look-ups for a square, about twice the long
-    side over the short one for another. Every run read lies inside the rectangle,
-    so the minimum is of exactly its blocks.
+    last step flush with its end: four look-ups for a square, two a step for
+    another. Every run read lies inside the rectangle, so the minimum is of exactly
+    its blocks.
     """
     ky = log2[bi1 - bi0 + 1]
     kx = log2[bj1 - bj0 + 1]
