@@ -191,21 +191,20 @@ def block_min(table, log2, bi0, bi1, bj0, bj1):  # type: ignore[no-untyped-def]
     kx = log2[bj1 - bj0 + 1]
     k = min(ky, kx)
     w = 1 << k
-    if kx > ky:
-        # wide: along the columns, at the first and last rows' runs
-        i1s = bi1 - w + 1
-        last = bj1 - w + 1
-        m = min(table[k, bi0, last], table[k, i1s, last])
-        for s in range(bj0, last, w):
-            m = min(m, min(table[k, bi0, s], table[k, i1s, s]))
-        return m
-    # tall (or square): along the rows, at the first and last columns' runs
-    j1s = bj1 - w + 1
-    last = bi1 - w + 1
-    m = min(table[k, last, bj0], table[k, last, j1s])
-    for s in range(bi0, last, w):
-        m = min(m, min(table[k, s, bj0], table[k, s, j1s]))
-    return m
+    wide = kx > ky
+    # the long side's run starts, stepped by w, and the short side's two ends
+    s, last = (bj0, bj1 - w + 1) if wide else (bi0, bi1 - w + 1)
+    e0, e1 = (bi0, bi1 - w + 1) if wide else (bj0, bj1 - w + 1)
+    m = np.float32(np.inf)
+    while True:
+        s = min(s, last)
+        if wide:
+            m = min(m, min(table[k, e0, s], table[k, e1, s]))
+        else:
+            m = min(m, min(table[k, s, e0], table[k, s, e1]))
+        if s == last:
+            return m
+        s += w
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
