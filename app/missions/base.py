@@ -320,6 +320,10 @@ class FlightState(Generic[I]):
         Set when RUNNING ended (or the mission gave up); reported at Finish.
     inner : I
         The mission-specific state (None until TO_START begins).
+    ground_z_m : float or None
+        Height of the vehicle in F_W where it armed (None before): the takeoff, the
+        airborne test and the landing are judged from it. An autopilot's local frame
+        puts the ground where its estimator started, not necessarily at z = 0.
     """
 
     phase: Phase = Phase.PREFLIGHT
@@ -331,6 +335,11 @@ class FlightState(Generic[I]):
     last_stamp_s: float = -math.inf
     result: RunResult | None = None
     inner: I | None = None
+    ground_z_m: float | None = None
+
+    def height_m(self, v: VehicleState) -> float:
+        """The vehicle's height above where it armed (above z = 0 before it armed)."""
+        return float(v.p_W[2]) - (0.0 if self.ground_z_m is None else self.ground_z_m)
 
 
 class PhasedMission(Generic[I]):
@@ -393,6 +402,10 @@ class PhasedMission(Generic[I]):
         """Mission-specific report fields (gates passed, tracking RMSE, ...)."""
         return {}
 
+    def preflight(self, obs: Observation) -> str | None:
+        """Why the mission must not arm from where the vehicle is, or None (checked before arming)."""
+        return None
+
     def progress(self, inner: I, obs: Observation) -> str:
         """A few words on where the mission is, for the progress lines (e.g. the distance to go)."""
         return ""
@@ -434,11 +447,16 @@ class PhasedMission(Generic[I]):
 
         if state.phase is Phase.PREFLIGHT:
             if v.armed:
+                state = replace(state, ground_z_m=float(v.p_W[2]) if state.ground_z_m is None else state.ground_z_m)
                 return self._to(state, Phase.TAKEOFF, obs, (Takeoff(self.takeoff_altitude_m),), requested=True)
             if in_phase_s > self.phase_timeout_s:
                 return self._finish(state, obs, Outcome.ERROR, "vehicle did not arm")
             if not state.requested:
-                return replace(state, requested=True), (Arm(),)
+                refused = self.preflight(obs)
+                if refused is not None:
+                    return self._finish(state, obs, Outcome.ERROR, refused)
+                # (where it arms is the ground; a vehicle armed by someone else is taken as it is)
+                return replace(state, requested=True, ground_z_m=float(v.p_W[2])), (Arm(),)
             return state, ()
 
         if state.phase is Phase.TAKEOFF:
@@ -446,7 +464,7 @@ class PhasedMission(Generic[I]):
                 return self._to(state, Phase.TAKEOFF, obs, (Takeoff(self.takeoff_altitude_m),), requested=True)
             if in_phase_s > self.phase_timeout_s + self.takeoff_altitude_m:
                 return self._give_up(state, obs, Outcome.ERROR, "takeoff altitude not reached")
-            reached = v.p_W[2] >= self.takeoff_altitude_m - 0.25 and float(np.linalg.norm(v.v_W)) < 0.5
+            reached = state.height_m(v) >= self.takeoff_altitude_m - 0.25 and float(np.linalg.norm(v.v_W)) < 0.5
             if reached and v.landed_state is not LandedState.TAKING_OFF:
                 hover = Trajectory.hold(obs.t_s, v.p_W, v.yaw_rad)
                 return self._to(
@@ -487,7 +505,7 @@ class PhasedMission(Generic[I]):
         if state.phase is Phase.LANDING:
             if not state.requested:
                 return self._to(state, Phase.LANDING, obs, (Land(),), requested=True)
-            landed = v.landed_state is LandedState.ON_GROUND or (not v.armed and v.p_W[2] < 0.3)
+            landed = v.landed_state is LandedState.ON_GROUND or (not v.armed and state.height_m(v) < 0.3)
             result = state.result or RunResult(Outcome.ERROR, {"reason": "landed without a result"})
             if landed:
                 return self._finish(state, obs, result.outcome, None)
@@ -531,7 +549,7 @@ class PhasedMission(Generic[I]):
     ) -> tuple[FlightState[I], tuple[Command, ...]]:
         """Stop where we are and land, then finish with ``outcome``."""
         result = RunResult(outcome, {"reason": reason})
-        airborne = obs.vehicle.armed and obs.vehicle.p_W[2] > 0.3
+        airborne = obs.vehicle.armed and state.height_m(obs.vehicle) > 0.3
         if not airborne:
             return self._finish(replace(state, result=result), obs, outcome, reason)
         state = replace(state, result=result)

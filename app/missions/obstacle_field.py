@@ -69,6 +69,10 @@ class ObstacleFieldState:
     planned_end: TrajectorySample | None = None
 
 
+# the farthest the vehicle may arm from the start, across the ground, metres
+START_OFFSET_MAX_M = 2.0
+
+
 class ObstacleField(PhasedMission[ObstacleFieldState]):
     """The obstacle-field mission (see the module docstring)."""
 
@@ -82,6 +86,27 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
         )
         # PX4's default gains, and the drag the plans were budgeted against
         self.loop = LoopModel(drag_per_s=cfg.planner.limits.drag_per_s)
+
+    def preflight(self, obs: Observation) -> str | None:
+        """Refuse to arm farther than :data:`START_OFFSET_MAX_M` from the start, across the ground.
+
+        The climb and the move to the start are not checked against depth: they are
+        meant to be the short way up at the start. The start is in the autopilot's
+        local frame, whose origin is where its estimator started (PX4: where it
+        booted, kept until it restarts), so a vehicle flown before, or placed
+        elsewhere, would cross the field blind to reach it.
+        """
+        d = float(np.hypot(*(np.asarray(obs.vehicle.p_W[:2], dtype=float) - self.start_W[:2])))
+        if d <= START_OFFSET_MAX_M:
+            return None
+        x, y = (float(c) for c in obs.vehicle.p_W[:2])
+        return (
+            f"the vehicle is {d:.1f} m from the mission's start ({self.start_W[0]:g}, {self.start_W[1]:g}) "
+            f"at ({x:.1f}, {y:.1f}); the way there is not checked, so it must arm within "
+            f"{START_OFFSET_MAX_M:g} m of it: the mission's coordinates are the autopilot's local frame "
+            "(PX4: its origin is where it booted), so place the vehicle there, restart the autopilot, "
+            "or set start_W_m to where it is"
+        )
 
     def _send(self, traj: Trajectory) -> Trajectory:
         """What is queued for ``traj``: itself, with the feed-forward when compensating."""

@@ -14,11 +14,12 @@ import pytest
 
 from app.config import ObstacleFieldMission, PlannerKind, load_mission
 from app.missions import make_mission
-from app.missions.base import Outcome
-from app.missions.obstacle_field import ObstacleField
+from app.missions.base import Arm, Finish, Observation, Outcome, Phase, StartOffboard, Takeoff
+from app.missions.obstacle_field import START_OFFSET_MAX_M, ObstacleField
 from app.planning import ApfPlanner, HybridPlanner
 from app.planning.protocol import Mode, ModeSwitch, Outcome as POutcome, Stuck, StuckReason
 from app.planning.trajectory import Trajectory
+from app.state import FlightMode, LandedState, VehicleState
 from test_mission_figure_eight import fly
 
 
@@ -121,3 +122,40 @@ def test_progress_line_names_the_planner_mode_and_the_distance_to_go() -> None:
     assert mission.describe(FlightState(phase=Phase.TAKEOFF), obs) == ""
     line = mission.describe(FlightState(phase=Phase.RUNNING, inner=ObstacleFieldState()), obs)
     assert "to_goal= 15.5 m" in line
+
+
+def _obs(t, p, armed=False, mode=FlightMode.READY, landed=LandedState.ON_GROUND, v=(0.0, 0.0, 0.0)):
+    vs = VehicleState(stamp_s=t, p_W=np.array(p, dtype=float), v_W=np.array(v, dtype=float), armed=armed,
+                      flight_mode=mode, landed_state=landed, link_up=True)
+    return Observation(t, vs, None, None, 0.0)
+
+
+def test_a_vehicle_far_from_the_start_is_not_armed():
+    # the autopilot's local origin is where it booted: after a first flight the
+    # vehicle stands at the goal, and the way back to the start would be flown blind
+    mission = ObstacleField(_cfg(), planner=ScriptedPlanner(8.0))
+    state, cmds = mission.step(mission.initial_state(), _obs(0.0, (8.4, 0.3, 0.0)))
+    assert not any(isinstance(c, Arm) for c in cmds)
+    finish = next(c for c in cmds if isinstance(c, Finish))
+    assert finish.outcome is Outcome.ERROR
+    assert "8.4 m from the mission's start (0, 0)" in finish.report["reason"]
+    assert state.phase is Phase.DONE
+    # within START_OFFSET_MAX_M of it, it arms
+    mission = ObstacleField(_cfg(), planner=ScriptedPlanner(8.0))
+    _, cmds = mission.step(mission.initial_state(), _obs(0.0, (START_OFFSET_MAX_M - 0.1, 0.0, 0.0)))
+    assert any(isinstance(c, Arm) for c in cmds)
+
+
+def test_takeoff_is_judged_from_the_ground_where_the_vehicle_armed():
+    # a local frame whose ground is 0.6 m below z = 0 (the estimator's origin higher
+    # up): 1.5 m above that ground is z = 0.9, which is the takeoff reached
+    mission = ObstacleField(_cfg(), planner=ScriptedPlanner(8.0))
+    ground = -0.6
+    state, cmds = mission.step(mission.initial_state(), _obs(0.0, (0.0, 0.0, ground)))
+    assert any(isinstance(c, Arm) for c in cmds)
+    state, cmds = mission.step(state, _obs(0.1, (0.0, 0.0, ground), armed=True))
+    assert any(isinstance(c, Takeoff) for c in cmds) and state.phase is Phase.TAKEOFF
+    state, cmds = mission.step(state, _obs(1.0, (0.0, 0.0, 0.3), armed=True, mode=FlightMode.TAKEOFF, landed=LandedState.IN_AIR))
+    assert state.phase is Phase.TAKEOFF  # 0.9 m up: not yet
+    state, cmds = mission.step(state, _obs(3.0, (0.0, 0.0, 0.9), armed=True, mode=FlightMode.HOLD, landed=LandedState.IN_AIR))
+    assert state.phase is Phase.TO_START and any(isinstance(c, StartOffboard) for c in cmds)
