@@ -451,18 +451,28 @@ class MavsdkVehicle:
         if not (math.isfinite(altitude_m) and 0.3 < altitude_m <= 100):
             raise VehicleError(f"takeoff altitude must be in (0.3, 100] m, got {altitude_m}")
         z0 = float(self._p_W[2])
+        # the autopilot keeps the parameter (PX4 saves MIS_TAKEOFF_ALT): the user's
+        # value is put back once the takeoff is over (it is read when the climb starts)
+        before = float(await self._command("read the takeoff altitude", action.get_takeoff_altitude))
         await self._command("set takeoff altitude", lambda: action.set_takeoff_altitude(float(altitude_m)))
-        await self._command("takeoff", action.takeoff)
-        target = z0 + altitude_m
-        await self._wait_for(
-            f"takeoff to {altitude_m:g} m",
-            lambda: (
-                self._landed == LandedState.IN_AIR
-                and self._p_W[2] >= target - 0.25
-                and abs(self._v_W[2]) < 0.5
-            ),
-            self.takeoff_timeout_s,
-        )
+        try:
+            await self._command("takeoff", action.takeoff)
+            target = z0 + altitude_m
+            await self._wait_for(
+                f"takeoff to {altitude_m:g} m",
+                lambda: (
+                    self._landed == LandedState.IN_AIR
+                    and self._p_W[2] >= target - 0.25
+                    and abs(self._v_W[2]) < 0.5
+                ),
+                self.takeoff_timeout_s,
+            )
+        finally:
+            if math.isfinite(before) and before != float(altitude_m):
+                try:
+                    await self._command("restore the takeoff altitude", lambda: action.set_takeoff_altitude(before))
+                except VehicleError as err:
+                    log.warning("the autopilot keeps takeoff altitude %g m, not the %g m it had: %s", altitude_m, before, err)
 
     def make_link_realtime(self, priority: int) -> str | None:
         """Run libmavsdk's threads under SCHED_FIFO (:mod:`app.runtime.realtime`).

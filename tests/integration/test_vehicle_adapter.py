@@ -110,6 +110,9 @@ async def test_adapter_flies_connect_arm_takeoff_offboard_track_land_disarm():
             s = vehicle.state
             assert s.landed_state is LandedState.IN_AIR
             assert s.p_W[2] == pytest.approx(1.5, abs=0.3)
+            # climbed with 1.5 m, and the autopilot's own takeoff altitude put back
+            assert any(text == "param MIS_TAKEOFF_ALT = 1.5" for _, text in fake.px4.events)
+            assert fake.px4.params.values["MIS_TAKEOFF_ALT"] == pytest.approx(2.5)
 
             # in the air, offboard without a setpoint stream first: PX4 ACKs it and
             # stays in its mode; the adapter must see that in the heartbeat
