@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, TextIO
 
 from app.config import load_mission, load_world
-from app.errors import DepthpilotError, UsageError, VehicleError
+from app.errors import DepthpilotError, FlightLogError, UsageError, VehicleError
 from app.runtime.realtime import DEFAULT_PRIORITY
 
 __all__ = ["RunArgs", "run_command", "SimProcess", "free_port", "planner_placement"]
@@ -179,9 +179,8 @@ class SimProcess:
             line = self.proc.stdout.readline()
             if not line:
                 err = self.proc.stderr.read() if self.proc.stderr else ""
-                raise DepthpilotError(
-                    "the built-in simulator exited at start: " + (err.strip().splitlines() or ["no output"])[-1]
-                )
+                last = (err.strip().splitlines() or ["no output"])[-1]
+                raise DepthpilotError("the built-in simulator exited at start: " + last.removeprefix("depthpilot: "))
             if line.startswith(READY_PREFIX):
                 return
         self.stop()
@@ -201,6 +200,26 @@ class SimProcess:
             return json.loads(self.status_path.read_text())
         except (OSError, ValueError):
             return None
+
+
+def _remove_unflown(run_dir: Path) -> None:
+    """Remove what a run that never started wrote (its header, an empty log and recording, the simulator's status).
+
+    The directory was new or empty (:class:`~app.flightlog.writer.FlightLogWriter`
+    refuses any other), so nothing else is touched; it is left in place when
+    something else is in it.
+    """
+    from app.flightlog.writer import HEADER_NAME, LOG_NAME
+
+    for name in (HEADER_NAME, LOG_NAME, "sim_status.json", "depth.rec"):
+        try:
+            (run_dir / name).unlink()
+        except OSError:
+            pass
+    try:
+        run_dir.rmdir()
+    except OSError:
+        pass
 
 
 def _default_run_dir(mission_name: str) -> Path:
@@ -262,6 +281,18 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     control_keys = server_keys_for(operator_cfg)  # before anything starts: bad keys fly nothing
     if args.connect is not None and args.sim_args:
         raise UsageError("simulator options only apply without --connect")
+    if args.boot_delay_s is not None:
+        if args.connect is not None:
+            raise UsageError("--boot-delay applies to the built-in simulator only, not with --connect")
+        if not (math.isfinite(args.boot_delay_s) and 0.0 <= args.boot_delay_s <= 600.0):
+            raise UsageError(f"--boot-delay must be 0 to 600 s, got {args.boot_delay_s:g}")
+    if args.sim_args:
+        # the simulator's own parser, before it starts: a typo flies nothing
+        from app.sim.faults import parse_fault_args
+
+        parse_fault_args([v for k, v in zip(args.sim_args[::2], args.sim_args[1::2]) if k == "--fault"])
+    if args.log_dir is not None and not args.log_dir.strip():
+        raise UsageError("--log: the run directory's name is empty")
     # before a simulator starts or a run directory is made
     if args.depth is not None:
         check_depth_source(args.depth, record=args.record)
@@ -281,7 +312,12 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         "command": sys.argv,
         "mission_file": str(args.mission),
     }
-    flight_log = FlightLogWriter(run_dir, header)
+    try:
+        flight_log = FlightLogWriter(run_dir, header)
+    except FlightLogError as err:
+        if args.log_dir is None:
+            raise
+        raise UsageError(f"--log {err}") from None
 
     def progress(line: str) -> None:
         print(line, file=sys.stderr if args.json else out, flush=True)
@@ -290,6 +326,7 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     connect = args.connect
     depth_spec = args.depth
     sim_status: dict[str, Any] | None = None
+    flown = False
     try:
         if connect is None:
             scenario = args.world or args.mission
@@ -325,12 +362,17 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
                 await vehicle.close()
 
         report = asyncio.run(fly())
+        flown = True
         if recorder is not None:
             recorder.close()
     finally:
         if sim is not None:
             sim_status = sim.stop()
         flight_log.close()
+        if not flown and flight_log.records == 0:
+            # failed before the first record (the simulator, the control socket, the
+            # link): nothing was flown, and the same --log may be given again
+            _remove_unflown(run_dir)
     result = _result_json(cfg, report, sim_status, run_dir)
     result["planner_in"] = supervisor.step_in
     if supervisor.step_ms:

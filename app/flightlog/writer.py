@@ -67,7 +67,7 @@ class FlightLogWriter:
     Parameters
     ----------
     run_dir : str or Path
-        Directory to create (parents too); it must not already hold a log.
+        Directory to create (parents too); if it exists it must be empty.
     header : Mapping
         What ``run.json`` records besides the format: by convention ``mission`` (the
         mission config as JSON), ``world`` (the world config), ``command`` (the command
@@ -81,13 +81,22 @@ class FlightLogWriter:
     Raises
     ------
     FlightLogError
-        The directory already holds a flight log or cannot be written.
+        The directory is not empty, is a file, or cannot be written.
     """
 
     def __init__(self, run_dir: str | Path, header: Mapping[str, Any], flush_every: int = 200) -> None:
         self.run_dir = Path(run_dir)
         if (self.run_dir / LOG_NAME).exists():
             raise FlightLogError(f"{self.run_dir}: already holds a flight log ({LOG_NAME})")
+        if self.run_dir.exists() and not self.run_dir.is_dir():
+            raise FlightLogError(f"{self.run_dir}: is a file, not a directory")
+        try:
+            held = self.run_dir.is_dir() and any(self.run_dir.iterdir())
+        except OSError as err:
+            raise self._cannot_write(err) from None
+        if held:
+            # a run writes run.json, log.jsonl and more: nothing already there is overwritten
+            raise FlightLogError(f"{self.run_dir}: is not empty; a run directory must be new or empty")
         try:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             head = {"format": FORMAT, **to_jsonable(dict(header))}

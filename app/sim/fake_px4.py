@@ -230,6 +230,8 @@ def parse_udp_url(url: str) -> tuple[str, str, int]:
             f"MAVLink URL {url!r}: expected udpout://HOST:PORT (send to a client, like PX4"
             " SITL) or udpin://HOST:PORT (listen)"
         )
+    if parsed.port == 0:
+        raise UsageError(f"MAVLink URL {url!r}: port 0 is no port to send to or be found on; give one in 1-65535")
     return parsed.scheme, parsed.hostname, parsed.port
 
 

@@ -462,6 +462,16 @@ def options_from_args(args: Any) -> SimOptions:
         except ValueError:
             raise UsageError(f"--param {item!r}: expected NAME=VALUE") from None
     depth = None if getattr(args, "no_camera", False) else args.depth
+    if not (math.isfinite(args.boot_delay) and 0.0 <= args.boot_delay <= 600.0):
+        raise UsageError(f"--boot-delay must be 0 to 600 s, got {args.boot_delay:g}")
+    if args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.status:
+        parent = Path(args.status).parent
+        if not parent.is_dir():
+            raise UsageError(f"--status {args.status}: {parent} is not a directory")
+        if Path(args.status).is_dir():
+            raise UsageError(f"--status {args.status}: is a directory, not a file")
     return SimOptions(
         mavlink_url=args.mavlink or "udpout://127.0.0.1:14540",
         depth_url=depth,
