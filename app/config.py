@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, ValidationError, model_validator
 
 from app.errors import ConfigError
 from app.frames import G_M_S2
@@ -58,10 +58,13 @@ __all__ = [
     "check_file",
 ]
 
-Vec3 = tuple[float, float, float]
-PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# numbers are numbers: a YAML `true` or "30" where a number belongs is an error,
+# not 1.0 or 30 (Strict: an int is still taken where a float belongs)
+_Float = Annotated[float, Strict()]
+Vec3 = tuple[_Float, _Float, _Float]
+PosFloat = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Strict(), Field(ge=0, allow_inf_nan=False)]
+FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 
 
 class _Model(BaseModel):
@@ -80,20 +83,20 @@ class CameraConfig(_Model):
     axis, x right, y down in the image.
     """
 
-    width_px: Annotated[int, Field(ge=16, le=4096)] = 640
-    height_px: Annotated[int, Field(ge=16, le=4096)] = 360
-    hfov_deg: Annotated[float, Field(gt=10, lt=170)] = 90.0
+    width_px: Annotated[int, Strict(), Field(ge=16, le=4096)] = 640
+    height_px: Annotated[int, Strict(), Field(ge=16, le=4096)] = 360
+    hfov_deg: Annotated[float, Strict(), Field(gt=10, lt=170)] = 90.0
     min_range_m: PosFloat = 0.1
     max_range_m: PosFloat = 12.0
     rate_hz: PosFloat = 30.0
     # camera origin in the body frame F_B (x forward, y left, z up), metres
     mount_p_B_m: Vec3 = (0.08, 0.0, 0.02)
     # positive pitches the optical axis up, about the body's y axis
-    mount_pitch_deg: Annotated[float, Field(ge=-45, le=45)] = 0.0
+    mount_pitch_deg: Annotated[float, Strict(), Field(ge=-45, le=45)] = 0.0
     # stereo-like noise: sigma_z = noise_k_per_m * z^2 (disparity error / (f * baseline))
     noise_k_per_m: NonNegFloat = 0.01
     # fraction of pixels returned invalid (stereo holes), simulator only
-    hole_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.01
+    hole_fraction: Annotated[float, Strict(), Field(ge=0, lt=1)] = 0.01
     # capture-to-publish latency, simulator only
     latency_s: NonNegFloat = 0.03
 
@@ -156,7 +159,7 @@ class ShieldConfig(_Model):
     # invalid depth pixels (NaN, 0: stereo holes) take the smallest valid depth within this
     # many pixels (a min filter); a hole with no valid neighbour counts as an obstacle
     # at the lens. 0 treats every hole as an obstacle.
-    hole_fill_px: Annotated[int, Field(ge=0, le=16)] = 2
+    hole_fill_px: Annotated[int, Strict(), Field(ge=0, le=16)] = 2
     facing: ShieldFacing = ShieldFacing.WORLD_X
     # the sphere the widened shield must show whole (app.perception.collision): the
     # body's 0.17 m and 5 cm beside it; it must lie before the shield plane, so at most
@@ -227,7 +230,7 @@ class LimitsConfig(_Model):
     # its drag. Below PX4's MPC_TILTMAX_AIR (45 deg), to leave its feedback room:
     # without it a fast plan asks more than the autopilot can fly, and what is flown
     # is no longer what was checked. None: no budget (a_max alone)
-    tilt_max_deg: Annotated[float, Field(gt=0, lt=90)] | None = 35.0
+    tilt_max_deg: Annotated[float, Strict(), Field(gt=0, lt=90)] | None = 35.0
     # linear drag per unit mass, 1/s (PX4 SIH: SIH_KDV / SIH_MASS = 1 /s); also the
     # drag of the loop model whose feed-forward makes the autopilot fly each patch
     drag_per_s: NonNegFloat = 1.0
@@ -282,7 +285,7 @@ class EscapeConfig(_Model):
     plane_ahead_m: NonNegFloat = 0.3
     # search planes: the first plane_ahead_m beyond the colliding point, each further
     # one plane_step_m beyond the previous (1: the thesis's single plane)
-    planes: Annotated[int, Field(ge=1, le=8)] = 4
+    planes: Annotated[int, Strict(), Field(ge=1, le=8)] = 4
     plane_step_m: PosFloat = 0.5
     # candidates are ranked by d + goal_line_weight * (in-plane distance from the goal
     # line y = y_g, z = z_g), dimensionless; 0 ranks the closest first (the thesis)
@@ -295,17 +298,17 @@ class EscapeConfig(_Model):
     # a candidate counts only if the next margin_steps candidates beyond it, in its
     # direction and plane, are FREE too: d_l * margin_steps of free space beside the
     # escape point, so that a marginal pass does not end in front of the obstacle
-    margin_steps: Annotated[int, Field(ge=0, le=4)] = 1
+    margin_steps: Annotated[int, Strict(), Field(ge=0, le=4)] = 1
     # ... and only if the same candidates in the next margin_planes planes are FREE:
     # free space plane_step_m * margin_planes ahead of the point where the vehicle may
     # come to rest, for the autopilot's overshoot (0: the thesis)
-    margin_planes: Annotated[int, Field(ge=0, le=4)] = 1
+    margin_planes: Annotated[int, Strict(), Field(ge=0, le=4)] = 1
     # FREE candidates whose rollouts are collision-checked per escape search
-    max_rollouts: Annotated[int, Field(ge=1, le=32)] = 6
+    max_rollouts: Annotated[int, Strict(), Field(ge=1, le=32)] = 6
     # ESCAPE -> GOAL also when the GOAL rollout from the planned state is FREE, not only
     # at the escape point at about zero velocity (the thesis's guard); checked at every
     # frame, from the queued ESCAPE patch a replan lead ahead
-    exit_when_goal_free: bool = True
+    exit_when_goal_free: StrictBool = True
     # no admissible patch for backout_after_s with the vehicle at rest (a pocket the
     # forward camera cannot see out of): retrace up to backout_m of the path already
     # flown (every point of it was checked when planned) at backout_speed_m_s, then
@@ -313,22 +316,22 @@ class EscapeConfig(_Model):
     backout_m: NonNegFloat = 1.5
     backout_after_s: PosFloat = 1.0
     backout_speed_m_s: PosFloat = 0.6
-    backout_max: Annotated[int, Field(ge=0, le=50)] = 6
+    backout_max: Annotated[int, Strict(), Field(ge=0, le=50)] = 6
     # heading as part of the plan: each sample's yaw turns toward its horizontal
     # velocity when faster than yaw_follow_speed_m_s, at most yaw_rate_max_deg_s, and
     # holds below it (0 m/s: a fixed heading, the thesis's). The shield then faces
     # the capture heading (ShieldFacing.HEADING, set by the planner).
     yaw_follow_speed_m_s: NonNegFloat = 0.3
-    yaw_rate_max_deg_s: Annotated[float, Field(gt=0.0, le=360.0)] = 90.0
+    yaw_rate_max_deg_s: Annotated[float, Strict(), Field(gt=0.0, le=360.0)] = 90.0
     # no admissible patch at rest for backout_after_s (and slower than a quarter of
     # stop_speed_m_s): turn in place to the goal heading, then to it +-yaw_scan_deg
     # (degrees, the goal line's side first), and search from each view before
     # backing out (0: no scan, the thesis)
-    yaw_scan_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 75.0
+    yaw_scan_deg: Annotated[float, Strict(), Field(ge=0.0, le=180.0)] = 75.0
     # an admissible patch from rest that leaves more than this off the heading
     # (degrees; 0: never) is faced first, by a turn in place: its first samples are
     # flown blind, in the near field, and beside the lens may lie what no frame showed
-    face_from_rest_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 15.0
+    face_from_rest_deg: Annotated[float, Strict(), Field(ge=0.0, le=180.0)] = 15.0
     # the GOAL law's aim (the goal, or the route's aim) climbs or descends no steeper
     # than this (degrees) from a rollout start inside the camera's near field (at
     # rest, or creeping: the start is the vehicle or just ahead of it). Just past the
@@ -336,7 +339,7 @@ class EscapeConfig(_Model):
     # shield) the shield's edges are a few centimetres inside the vertical half field
     # of view (29 deg for 640x360 at 90 deg across), so only about 3 deg keeps the
     # rollout in view; from farther ahead the aim is not moved (0: off, the thesis)
-    near_climb_deg: Annotated[float, Field(ge=0.0, le=80.0)] = 3.0
+    near_climb_deg: Annotated[float, Strict(), Field(ge=0.0, le=80.0)] = 3.0
     # an escape point is a waypoint to pass, not a place to stop: the ESCAPE law's
     # reference is carried this far beyond it (metres), on the line from where the
     # escape began, so that the law does not slow into it, and G(ESCAPE -> GOAL)
@@ -376,10 +379,10 @@ class PointMemoryConfig(_Model):
     Off: the thesis's check of the current frame alone.
     """
 
-    enabled: bool = True
+    enabled: StrictBool = True
     keep_s: PosFloat = 3.0  # frames older than this are forgotten
     voxel_m: PosFloat = 0.1  # one point kept per cube of this edge
-    columns: Annotated[int, Field(ge=4, le=640)] = 80  # points across the image (block medians)
+    columns: Annotated[int, Strict(), Field(ge=4, le=640)] = 80  # points across the image (block medians)
     # returns beyond this optical depth are not kept: the memory is for the near field,
     # and stereo noise grows like z^2 (4 sigma is 0.36 m at 3 m with the default camera)
     max_range_m: PosFloat = 3.0
@@ -401,7 +404,7 @@ class ViewsConfig(_Model):
     thesis's check of the current frame alone.
     """
 
-    enabled: bool = True
+    enabled: StrictBool = True
     keep_s: PosFloat = 3.0  # as long as the point memory keeps its returns
     # a view every 0.25 s: 12 kept, about 160 MB at 640x360 (every 0.1 s was no better
     # in lockstep sweeps at 4 m/s)
@@ -429,11 +432,11 @@ class RouteConfig(_Model):
     low obstacle. Off: the GOAL law aims at the goal (the thesis).
     """
 
-    enabled: bool = True
+    enabled: StrictBool = True
     # the route is followed from where the vehicle was blocked at rest (no admissible
     # patch for escape.backout_after_s) until it is release_m closer to the goal
     release_m: PosFloat = 3.0
-    cell_m: Annotated[float, Field(ge=0.05, le=1.0)] = 0.1
+    cell_m: Annotated[float, Strict(), Field(ge=0.05, le=1.0)] = 0.1
     # a cell nearer than this to a seen return is blocked: the shield's half width
     # (0.35 m) and a little, so a way the route takes can pass the shield check
     inflate_m: PosFloat = 0.4
@@ -462,7 +465,7 @@ class RouteConfig(_Model):
     # (degrees): well inside the camera's vertical half field of view (29 deg for
     # 640x360 at 90 deg across), so the rollouts toward it stay in view (from a
     # start in the near field, escape.near_climb_deg applies)
-    max_climb_deg: Annotated[float, Field(gt=0.0, le=80.0)] = 15.0
+    max_climb_deg: Annotated[float, Strict(), Field(gt=0.0, le=80.0)] = 15.0
 
 
 class ApfConfig(_Model):
@@ -482,7 +485,7 @@ class ApfConfig(_Model):
     d_star_m: PosFloat = 1.0  # quadratic / conic attraction switch
     waypoint_rate_hz: PosFloat = 2.0
     step_m: PosFloat = 2.0  # waypoint distance ahead (beyond the near field)
-    max_heading_deg: Annotated[float, Field(gt=0, lt=90)] = 20.0
+    max_heading_deg: Annotated[float, Strict(), Field(gt=0, lt=90)] = 20.0
 
 
 class ArrivalConfig(_Model):
@@ -504,7 +507,7 @@ class ArrivalConfig(_Model):
     thesis, the goal aim point converged on.
     """
 
-    at_cruise: bool = True
+    at_cruise: StrictBool = True
 
 
 class PlannerConfig(_Model):
@@ -524,7 +527,7 @@ class PlannerConfig(_Model):
     """
 
     kind: PlannerKind = PlannerKind.HYBRID
-    t_s_s: Annotated[float, Field(gt=0, le=0.5)] = 0.02
+    t_s_s: Annotated[float, Strict(), Field(gt=0, le=0.5)] = 0.02
     t_h_s: PosFloat = 1.0
     t_safety_s: PosFloat = 0.9
     lqr: LqrConfig = LqrConfig()
@@ -583,14 +586,14 @@ class GateSpec(_Model):
     frame_width_m: PosFloat = 0.1
     depth_m: PosFloat = 0.05
     # a gate frame stands on two posts down to the ground
-    posts: bool = True
+    posts: StrictBool = True
 
 
 class RandomFieldSpec(_Model):
     """A seeded random obstacle field."""
 
-    seed: int = 0
-    count: Annotated[int, Field(ge=0, le=10000)] | None = None
+    seed: Annotated[int, Strict(), Field(ge=0)] = 0
+    count: Annotated[int, Strict(), Field(ge=0, le=10000)] | None = None
     density_per_m2: NonNegFloat | None = None
     kinds: tuple[Literal["box", "cylinder"], ...] = ("cylinder",)
     radius_range_m: tuple[PosFloat, PosFloat] = (0.2, 0.5)
@@ -623,6 +626,12 @@ class WorldConfig(_Model):
     bounds_min_W_m: Vec3 = (-50.0, -50.0, 0.0)
     bounds_max_W_m: Vec3 = (50.0, 50.0, 20.0)
 
+    @model_validator(mode="after")
+    def _bounds(self) -> "WorldConfig":
+        if any(b <= a for a, b in zip(self.bounds_min_W_m, self.bounds_max_W_m)):
+            raise ValueError("bounds_max_W_m: must be > bounds_min_W_m on every axis")
+        return self
+
 
 # --------------------------------------------------------------------------- missions
 
@@ -646,10 +655,10 @@ class FailsafeConfig(_Model):
     # how long to wait for a lost link to come back before giving up on the landing
     link_recover_s: NonNegFloat = 10.0
     # remaining battery below this fraction (0-1) in flight: land
-    battery_land_fraction: Annotated[float, Field(ge=0, lt=1)] = 0.2
+    battery_land_fraction: Annotated[float, Strict(), Field(ge=0, lt=1)] = 0.2
     # the event loop silent this long while armed: a watchdog thread stops offboard
     # (ending MAVSDK's re-sends of the last setpoint) and commands hold
-    loop_stall_s: Annotated[float, Field(ge=0.05, le=5)] = 0.5
+    loop_stall_s: Annotated[float, Strict(), Field(ge=0.05, le=5)] = 0.5
 
     @model_validator(mode="after")
     def _order(self) -> "FailsafeConfig":
@@ -680,9 +689,13 @@ class OperatorConfig(_Model):
         "tcp://127.0.0.1:5570"
     )
     abort_policy: AbortPolicy = AbortPolicy.LAND
-    curve: bool = False
+    curve: StrictBool = False
     server_secret_key_file: str | None = None
     authorized_keys_dir: str | None = None
+
+
+# every mission flies at least this high above the ground (z = 0), metres
+MIN_FLIGHT_ALTITUDE_M = 0.5
 
 
 class _MissionBase(_Model):
@@ -692,7 +705,7 @@ class _MissionBase(_Model):
     vehicle: VehicleConfig = VehicleConfig()
     planner: PlannerConfig = PlannerConfig()
     world: WorldConfig = WorldConfig()
-    takeoff_altitude_m: Annotated[float, Field(gt=0.3, le=100)] = 2.5
+    takeoff_altitude_m: Annotated[float, Strict(), Field(gt=0.3, le=100)] = 2.5
     timeout_s: PosFloat = 120.0
     # geofence in F_W; no setpoint outside it is ever sent
     geofence_min_W_m: Vec3 = (-50.0, -50.0, 0.0)
@@ -702,7 +715,28 @@ class _MissionBase(_Model):
     def _fence(self) -> "_MissionBase":
         if any(b <= a for a, b in zip(self.geofence_min_W_m, self.geofence_max_W_m)):
             raise ValueError("geofence_max_W_m: must be > geofence_min_W_m on every axis")
+        if self.takeoff_altitude_m > self.geofence_max_W_m[2]:
+            raise ValueError(
+                f"takeoff_altitude_m: {self.takeoff_altitude_m:g} m is above the geofence's top ({self.geofence_max_W_m[2]:g} m)"
+            )
         return self
+
+    def _inside(
+        self, field: str, p: tuple[float, ...], margin: tuple[float, ...] = (0.0, 0.0, 0.0), z_field: str | None = None
+    ) -> None:
+        """Raise when the box ``p +- margin`` leaves the geofence, or its bottom is under 0.5 m.
+
+        ``field`` names the setting the error is about; ``z_field``, when the height
+        comes from another one.
+        """
+        lo, hi = self.geofence_min_W_m, self.geofence_max_W_m
+        for axis, c, m, a, b in zip("xyz", p, margin, lo, hi):
+            name = z_field if axis == "z" and z_field is not None else field
+            if c - m < a or c + m > b:
+                raise ValueError(f"{name}: reaches {axis} = {c - m if c - m < a else c + m:g} m, outside the geofence ({a:g} to {b:g} m)")
+        if p[2] - margin[2] < MIN_FLIGHT_ALTITUDE_M:
+            name = z_field or field
+            raise ValueError(f"{name}: flown at {p[2] - margin[2]:g} m, below the {MIN_FLIGHT_ALTITUDE_M:g} m a mission keeps above the ground")
 
 
 class FigureEightMission(_MissionBase):
@@ -713,10 +747,30 @@ class FigureEightMission(_MissionBase):
     size_x_m: PosFloat = 6.0  # full extent along x
     size_y_m: PosFloat = 3.0  # full extent along y
     period_s: PosFloat = 17.8
-    laps: Annotated[int, Field(ge=1, le=100)] = 1
+    laps: Annotated[int, Strict(), Field(ge=1, le=100)] = 1
     # compensate the autopilot's closed-loop lag so the flown path follows the reference
-    lag_compensation: bool = True
+    lag_compensation: StrictBool = True
     hover_before_s: NonNegFloat = 3.0
+
+    @model_validator(mode="after")
+    def _eight(self) -> "FigureEightMission":
+        a, b = self.size_x_m / 2.0, self.size_y_m / 2.0
+        self._inside("center_W_m", self.center_W_m)
+        self._inside("size_x_m", self.center_W_m, (a, 0.0, 0.0))
+        self._inside("size_y_m", self.center_W_m, (0.0, b, 0.0))
+        # x = a sin wt, y = b sin 2wt: the speed peaks at w hypot(a, 2b), the acceleration
+        # stays within w^2 hypot(a, 4b); with the drag the thrust must hold both
+        w = 2.0 * math.pi / self.period_s
+        v_peak, a_peak = w * math.hypot(a, 2.0 * b), w * w * math.hypot(a, 4.0 * b)
+        lim = self.planner.limits
+        need, budget = lim.drag_per_s * v_peak + a_peak, lim.thrust_budget_m_s2()
+        if need > budget:
+            raise ValueError(
+                f"period_s: a {self.size_x_m:g} m x {self.size_y_m:g} m eight in {self.period_s:g} s peaks at "
+                f"{v_peak:.2f} m/s and {a_peak:.2f} m/s^2, {need:.2f} m/s^2 of thrust against the drag, beyond the "
+                f"{budget:.2f} m/s^2 that planner.limits.tilt_max_deg {lim.tilt_max_deg:g} allows"
+            )
+        return self
 
 
 class GateEntry(_Model):
@@ -741,6 +795,12 @@ class SquareGatesMission(_MissionBase):
     pass_beyond_m: PosFloat = 1.0
     depth_window_m: PosFloat = 1.5  # threshold: expected gate range +- this
 
+    @model_validator(mode="after")
+    def _gates_inside(self) -> "SquareGatesMission":
+        for i, g in enumerate(self.gates):
+            self._inside(f"gates[{i}].center_W_m", g.center_W_m)
+        return self
+
 
 class ObstacleFieldMission(_MissionBase):
     """Cross an obstacle field to the goal plane x = goal_x_m (thesis 5.3, 5.4)."""
@@ -752,12 +812,14 @@ class ObstacleFieldMission(_MissionBase):
     cruise_altitude_m: PosFloat = 1.5
     # send each checked patch with the acceleration feed-forward that makes PX4's
     # closed loop fly it (app.planning.loop.feedforward), not half a second behind it
-    lag_compensation: bool = True
+    lag_compensation: StrictBool = True
 
     @model_validator(mode="after")
     def _goal(self) -> "ObstacleFieldMission":
         if self.goal_x_m <= self.start_W_m[0]:
             raise ValueError("goal_x_m: must be ahead of start_W_m (larger x)")
+        self._inside("start_W_m", (self.start_W_m[0], self.start_W_m[1], self.cruise_altitude_m), z_field="cruise_altitude_m")
+        self._inside("goal_x_m", (self.goal_x_m, self.goal_y_m, self.cruise_altitude_m), z_field="cruise_altitude_m")
         return self
 
 
@@ -852,9 +914,32 @@ def load_yaml(path: str | Path) -> tuple[Any, _LineMap]:
         raise ConfigError("file is empty", str(path), 1)
     try:
         lines.walk(node)
+        _no_duplicate_keys(node, str(path))
     except RecursionError:
         raise ConfigError("invalid YAML: nested too deeply", str(path)) from None
     return data, lines
+
+
+def _no_duplicate_keys(node: yaml.Node, path: str) -> None:
+    """Raise on a key given twice in one mapping (YAML would keep the last one silently)."""
+    seen: set[int] = set()
+    stack = [node]
+    while stack:
+        n = stack.pop()
+        if id(n) in seen:  # (an alias shares its anchor's node)
+            continue
+        seen.add(id(n))
+        if isinstance(n, yaml.MappingNode):
+            first: dict[str, int] = {}
+            for k, v in n.value:
+                if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
+                    line = k.start_mark.line + 1
+                    if k.value in first:
+                        raise ConfigError(f"key {k.value!r} given twice (first on line {first[k.value]})", path, line)
+                    first[k.value] = line
+                stack.append(v)
+        elif isinstance(n, yaml.SequenceNode):
+            stack.extend(n.value)
 
 
 def _format_loc(loc: tuple[Any, ...]) -> str:
@@ -920,9 +1005,11 @@ def _first_error(exc: ValidationError, data: Any) -> tuple[str, tuple[Any, ...]]
     loc = _clean_loc(tuple(first.get("loc", ())), data)
     message = _message(first)
     # model validators name their field as "field_name: message"
-    named = re.match(r"^([a-z_][a-zA-Z0-9_]*): (.*)$", message)
+    # ("gates[0].center_W_m: message" for a field further down)
+    named = re.match(r"^([a-z_][a-zA-Z0-9_]*(?:\[\d+\]|\.[a-z_][a-zA-Z0-9_]*)*): (.*)$", message, re.DOTALL)
     if named and first.get("type") == "value_error":
-        loc = loc + (named.group(1),)
+        parts = re.findall(r"[a-z_][a-zA-Z0-9_]*|\[\d+\]", named.group(1))
+        loc = loc + tuple(int(x[1:-1]) if x.startswith("[") else x for x in parts)
         message = named.group(2)
     if first.get("type") in ("union_tag_invalid", "union_tag_not_found"):
         # name the discriminating key (`mission`, `kind`), not just its parent

@@ -64,6 +64,25 @@ def test_camera_default_is_a_90_degree_640x360_stream() -> None:
         ("mission: square_gates\ngates:\n  - center_W_m: [1, 2, x]\n", 3, "gates[0].center_W_m[2]", "valid number"),
         ("mission: figure_eight\nperiod_s: .nan\n", 2, "period_s", ""),
         ("mission: figure_eight\nlaps: 2.5\n", 2, "laps", ""),
+        # a number is a number, a switch a switch: no YAML true for 1 s, no "30" for 30
+        ("mission: figure_eight\ntimeout_s: true\n", 2, "timeout_s", "valid number"),
+        ("mission: figure_eight\ntimeout_s: '30'\n", 2, "timeout_s", "valid number"),
+        ("mission: figure_eight\nlaps: true\n", 2, "laps", "valid integer"),
+        ("mission: figure_eight\nlag_compensation: 1\n", 2, "lag_compensation", "valid boolean"),
+        ("mission: figure_eight\nlag_compensation: 'on'\n", 2, "lag_compensation", "valid boolean"),
+        ("mission: figure_eight\ncenter_W_m: [0, '1', 2]\n", 2, "center_W_m[1]", "valid number"),
+        # what the mission flies stays inside its geofence and above the ground
+        ("mission: figure_eight\ncenter_W_m: [0, 0, -3]\n", 2, "center_W_m", "outside the geofence"),
+        ("mission: figure_eight\ncenter_W_m: [0, 0, 0.2]\n", 2, "center_W_m", "below the 0.5 m"),
+        ("mission: figure_eight\nsize_x_m: 200\n", 2, "size_x_m", "reaches x = -100 m, outside the geofence"),
+        ("mission: figure_eight\nperiod_s: 0.5\n", 2, "period_s", "m/s^2 of thrust against the drag"),
+        ("mission: obstacle_field\ngoal_x_m: 200\n", 2, "goal_x_m", "outside the geofence"),
+        ("mission: obstacle_field\ncruise_altitude_m: 50\n", 2, "cruise_altitude_m", "outside the geofence"),
+        ("mission: obstacle_field\nstart_W_m: [0, 0, 1.5]\ngoal_x_m: 9\ngeofence_min_W_m: [5, -1, 0]\n", 2, "start_W_m", "reaches x = 0 m, outside the geofence (5 to 50 m)"),
+        ("mission: figure_eight\ntakeoff_altitude_m: 30\n", 2, "takeoff_altitude_m", "above the geofence's top"),
+        ("mission: square_gates\ngates:\n  - center_W_m: [500, 0, 1.5]\n", 3, "gates[0].center_W_m", "reaches x = 500 m, outside the geofence"),
+        ("mission: figure_eight\nworld:\n  bounds_min_W_m: [5, 0, 0]\n  bounds_max_W_m: [1, 9, 9]\n", 4, "world.bounds_max_W_m", "must be > bounds_min_W_m"),
+        ("mission: obstacle_field\nworld:\n  random_fields:\n    - {count: 5, seed: -1}\n", 4, "world.random_fields[0].seed", "greater than or equal"),
     ],
 )
 def test_bad_values_name_file_line_and_field(tmp_path, text, line, field, message) -> None:
@@ -119,3 +138,15 @@ def test_models_are_frozen() -> None:
 
 def test_check_accepts_the_shipped_vehicle_file() -> None:
     assert "ok" in check_file(ROOT / "config" / "vehicle.yaml")
+
+
+def test_a_key_given_twice_is_an_error_not_the_last_one_silently(tmp_path) -> None:
+    path = write(tmp_path, "mission: figure_eight\ntimeout_s: 10\nlaps: 1\ntimeout_s: 500\n")
+    with pytest.raises(ConfigError) as info:
+        load_mission(path)
+    assert info.value.line == 4 and "key 'timeout_s' given twice (first on line 2)" in info.value.message
+    # in a nested mapping too; the same key in two mappings is fine
+    path = write(tmp_path, "mission: obstacle_field\nplanner:\n  limits: {v_max_m_s: 2}\n  views: {keep_s: 2}\n  limits: {a_max_m_s2: 2}\n")
+    with pytest.raises(ConfigError, match="key 'limits' given twice"):
+        load_mission(path)
+    load_mission(write(tmp_path, "mission: obstacle_field\nplanner:\n  views: {enabled: true}\n  route: {enabled: true}\n"))
