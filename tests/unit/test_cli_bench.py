@@ -199,3 +199,46 @@ def test_an_obstacle_mission_on_a_vehicle_without_a_depth_source_is_refused_befo
     assert main(["run", "missions/obstacle_field.yaml", "--connect", "udpin://0.0.0.0:14540", "--log", str(run_dir)]) == 2
     assert "needs a depth source" in capsys.readouterr().err
     assert not run_dir.exists()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--fault", "bogus"], "--fault 'bogus': unknown fault"),
+        (["--boot-delay", "nan"], "--boot-delay must be 0 to 600 s"),
+        (["--boot-delay", "-5"], "--boot-delay must be 0 to 600 s"),
+        (["--connect", "udpin://0.0.0.0:14540", "--boot-delay", "3"], "--boot-delay applies to the built-in simulator only"),
+    ],
+)
+def test_bad_simulator_options_are_refused_before_it_starts(extra: list[str], message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / "run"
+    assert main(["run", "missions/figure_eight.yaml", *extra, "--log", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "starting the built-in simulator" not in err
+    assert not run_dir.exists()
+
+
+def test_a_run_directory_holding_other_files_is_refused_and_left_as_it_was(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "run.json").write_text("important\n")
+    assert main(["run", "missions/figure_eight.yaml", "--log", str(run_dir)]) == 2
+    err = capsys.readouterr().err
+    assert "is not empty; a run directory must be new or empty" in err and "starting the built-in simulator" not in err
+    assert (run_dir / "run.json").read_text() == "important\n" and len(list(run_dir.iterdir())) == 1
+    assert main(["run", "missions/figure_eight.yaml", "--log", ""]) == 2
+    assert "--log: the run directory's name is empty" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--seed", "-1"], "--seed must be >= 0"),
+        (["--boot-delay", "inf"], "--boot-delay must be 0 to 600 s"),
+        (["--mavlink", "udpout://127.0.0.1:0"], "port 0 is no port"),
+        (["--status", "/nonexistent-dir/s.json"], "is not a directory"),
+    ],
+)
+def test_bad_sim_options_are_one_line(extra: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", "--no-camera", *extra]) == 2
+    assert message in capsys.readouterr().err
