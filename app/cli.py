@@ -157,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--no-noise", action="store_true", help="depth noise and holes off")
     w.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     w.add_argument("--out", required=True, metavar="DIR", help="output directory: runs.jsonl, summary.json, table.md, *.png")
+    w.add_argument("--overwrite", action="store_true", help="replace an earlier sweep's files in --out")
     w.add_argument("--json", action="store_true", help="progress to stderr; the last stdout line is the JSON summary")
 
     return p

@@ -198,8 +198,21 @@ class SweepSpec:
             raise UsageError("--speeds: every speed must be a finite number > 0 (m/s)")
         if not (0 < self.camera_scale <= 1):
             raise UsageError(f"--camera-scale: must be in (0, 1], got {self.camera_scale}")
+        cam = self.mission.vehicle.camera
+        w, h = round(cam.width_px * self.camera_scale), round(cam.height_px * self.camera_scale)
+        if min(w, h) < MIN_IMAGE_PX:
+            raise UsageError(
+                f"--camera-scale: {self.camera_scale:g} renders the {cam.width_px}x{cam.height_px} camera at {w}x{h}, "
+                f"under {MIN_IMAGE_PX} px a side"
+            )
         if self.timeout_s is not None and not self.timeout_s > 0:
             raise UsageError(f"--timeout: must be > 0 s, got {self.timeout_s}")
+        twice = sorted({p for p in self.planners if self.planners.count(p) > 1})
+        if twice:
+            raise UsageError(f"--planner: {', '.join(twice)} given twice (each planner flies every world once)")
+        n = len(self.seeds) * len(self.planners) * len(self.densities) * len(self.speeds_m_s)
+        if n > MAX_RUNS:
+            raise UsageError(f"--seeds {self.seeds.start}:{self.seeds.stop} makes {n:,} runs; a sweep flies at most {MAX_RUNS:,}")
 
     def runs(self) -> list[RunSpec]:
         """Every run of the grid, seeds innermost (so early results cover every planner)."""
@@ -590,6 +603,14 @@ class Progress:
 
 # --------------------------------------------------------------------------- the sweep
 
+# the smallest image side the camera model takes (CameraConfig.width_px, height_px)
+MIN_IMAGE_PX = 16
+# runs in one sweep (its grid is built, and its records kept, in memory)
+MAX_RUNS = 1_000_000
+# the files a sweep writes in its output directory
+OUTPUT_FILES = ("runs.jsonl", "summary.json", "table.md")
+
+
 def run_sweep(
     spec: SweepSpec,
     out_dir: str | Path,
@@ -598,6 +619,7 @@ def run_sweep(
     scheduler: str | None = None,
     progress: TextIO | None = None,
     plots: bool = True,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Fly every run of ``spec``, write records, summary, table and plots to ``out_dir``.
 
@@ -605,8 +627,9 @@ def run_sweep(
     ----------
     spec : SweepSpec
     out_dir : path
-        Created if missing; ``runs.jsonl``, ``summary.json``, ``table.md`` and the
-        PNGs in it are replaced.
+        Created if missing. When it already holds a sweep's ``runs.jsonl``,
+        ``summary.json`` or ``table.md``, those and its PNGs are replaced only with
+        ``overwrite``.
     workers : int
         Parallel runs (process pool size, or LocalCluster workers for Dask).
     executor : {"process", "dask"}
@@ -616,6 +639,8 @@ def run_sweep(
         Where the progress bar goes (stderr if None).
     plots : bool
         Write the PNGs.
+    overwrite : bool
+        Replace an earlier sweep's files in ``out_dir`` (``--overwrite``).
 
     Returns
     -------
@@ -634,18 +659,25 @@ def run_sweep(
     if executor == "dask":
         _import_dask()  # fail before any work
     out = Path(out_dir)
+    held = [name for name in OUTPUT_FILES if (out / name).exists()]
+    if held and not overwrite:
+        raise UsageError(f"--out {out}: holds an earlier sweep ({', '.join(held)}); give another directory, or --overwrite to replace it")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise UsageError(f"--out {out}: cannot create the directory ({err})") from err
-    runs = spec.runs()
-    bar = Progress(len(runs), progress)
-    records: list[dict[str, Any]] = []
-    results = _map_process(runs, workers) if executor == "process" else _map_dask(runs, workers, scheduler)
+        raise UsageError(f"--out {out}: cannot create the directory ({err.strerror or err})") from err
     jsonl = out / "runs.jsonl"
+    try:
+        f = jsonl.open("w")  # before any run: a directory that cannot be written costs no flights
+    except OSError as err:
+        raise UsageError(f"--out {out}: cannot write {jsonl.name} ({err.strerror or err})") from err
+    records: list[dict[str, Any]] = []
     # records are appended as they finish (an interrupted sweep keeps what it flew),
     # then rewritten in grid order so that the file does not depend on scheduling
-    with jsonl.open("w") as f:
+    with f:
+        runs = spec.runs()
+        bar = Progress(len(runs), progress)
+        results = _map_process(runs, workers) if executor == "process" else _map_dask(runs, workers, scheduler)
         for rec in results:
             records.append(rec)
             f.write(json.dumps(rec) + "\n")
@@ -722,7 +754,7 @@ def sweep_command(args: Any) -> int:
     )
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     summary = run_sweep(spec, args.out, workers=workers, executor=args.executor, scheduler=args.scheduler,
-                        plots=not args.no_plots)
+                        plots=not args.no_plots, overwrite=args.overwrite)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -7,6 +7,7 @@ The flights use a tiny field (goal 8 m away, 4 obstacles, quarter-resolution cam
 from __future__ import annotations
 
 import json
+import re
 import math
 import sys
 import time
@@ -362,3 +363,35 @@ def test_paired_comparison_matches_runs_by_seed_and_times_only_common_successes(
     assert (c["pairs"], c["both_success"], c["only_h"], c["only_a"]) == (3, 1, 1, 1)
     assert c["mean_time_to_goal_s"] == {"h": 10.0, "a": 14.0}
     assert "- h vs a: both arrive in 1 of 3" in table_markdown(summarize(recs))
+
+
+def test_an_earlier_sweep_is_replaced_only_with_overwrite(tiny, tmp_path) -> None:
+    spec = _spec(tiny, seeds=range(1), planners=("hybrid",))
+    out = tmp_path / "s"
+    run_sweep(spec, out, workers=1, plots=False)
+    before = (out / "runs.jsonl").read_text()
+    with pytest.raises(UsageError, match=r"holds an earlier sweep \(runs.jsonl, summary.json, table.md\); give another directory, or --overwrite"):
+        run_sweep(spec, out, workers=1, plots=False)
+    assert (out / "runs.jsonl").read_text() == before
+    run_sweep(spec, out, workers=1, plots=False, overwrite=True)
+
+
+def test_a_directory_that_cannot_take_the_records_is_refused_before_any_run(tiny, tmp_path) -> None:
+    out = tmp_path / "s"
+    (out / "runs.jsonl").mkdir(parents=True)
+    with pytest.raises(UsageError, match="cannot write runs.jsonl"):
+        run_sweep(_spec(tiny, seeds=range(1), planners=("hybrid",)), out, workers=1, plots=False, overwrite=True)
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        (dict(planners=("hybrid", "hybrid")), "--planner: hybrid given twice"),
+        (dict(seeds=range(0, 10**9)), "--seeds 0:1000000000 makes 2,000,000,000 runs; a sweep flies at most 1,000,000"),
+        (dict(camera_scale=0.02), "renders the 640x360 camera at 13x7, under 16 px a side"),
+    ],
+)
+def test_a_sweep_that_cannot_be_flown_is_refused_up_front(kw, message) -> None:
+    mission = load_mission("missions/obstacle_field.yaml")
+    with pytest.raises(UsageError, match=re.escape(message)):
+        SweepSpec(mission=mission, **{"seeds": range(1), "camera_scale": 0.5, **kw})
