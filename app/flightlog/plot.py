@@ -19,18 +19,20 @@ from typing import Any
 
 import numpy as np
 
-from app.errors import FlightLogError
-from app.flightlog.reader import FlightLog, read_run
+from app.errors import DepthpilotError, FlightLogError
+from app.flightlog.reader import HEADER_NAME, FlightLog, read_run
 
 __all__ = ["plot_run"]
 
 
-def _world_geometry(header: dict[str, Any]) -> Any:
-    """The header's world as :class:`app.sim.world.World`, or None if it has none."""
+def _world_geometry(header: dict[str, Any], path: Path) -> Any:
+    """The header's world as :class:`app.sim.world.World`, or None if it has none (``path``: the header's file)."""
     world = header.get("world")
     if not world:
         return None
-    from app.config import WorldConfig
+    from pydantic import ValidationError
+
+    from app.config import WorldConfig, validation_summary
     from app.sim.world import World
 
     mission = header.get("mission") or {}
@@ -40,8 +42,10 @@ def _world_geometry(header: dict[str, Any]) -> Any:
         goal = (mission["goal_x_m"], mission.get("goal_y_m", 0.0), mission.get("cruise_altitude_m", 1.5))
     try:
         return World.from_config(WorldConfig.model_validate(world), start_W=start, goal_W=goal)
-    except Exception as err:  # a header from another version: plot without obstacles
-        raise FlightLogError(f"run.json: world cannot be rebuilt: {err}") from None
+    except ValidationError as err:  # a header from another version, or edited
+        raise FlightLogError(f"{path}: the world cannot be rebuilt: {validation_summary(err, world)}") from None
+    except DepthpilotError as err:
+        raise FlightLogError(f"{path}: the world cannot be rebuilt: {err}") from None
 
 
 def _draw_obstacles(ax: Any, world: Any, view: str) -> None:
@@ -184,10 +188,13 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise FlightLogError(f"{out}: cannot create the output directory: {err.strerror}") from None
-    world = _world_geometry(log.header)
+    world = _world_geometry(log.header, Path(run_dir) / HEADER_NAME)
     paths = [out / "top.png", out / "side.png", out / "positions.png", out / "modes.png"]
-    _view(log, world, "top", paths[0])
-    _view(log, world, "side", paths[1])
-    _positions(log, paths[2])
-    _modes(log, paths[3])
+    try:
+        _view(log, world, "top", paths[0])
+        _view(log, world, "side", paths[1])
+        _positions(log, paths[2])
+        _modes(log, paths[3])
+    except OSError as err:
+        raise FlightLogError(f"{out}: cannot write the plots: {err.strerror or err}") from None
     return paths

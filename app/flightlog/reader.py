@@ -91,6 +91,30 @@ class FlightLog:
         return [r for r in self.of("event") if kind is None or r.get("kind") == kind]
 
 
+def _is_vec3(v: Any) -> bool:
+    return isinstance(v, list) and len(v) == 3 and all(x is None or (isinstance(x, (int, float)) and not isinstance(x, bool)) for x in v)
+
+
+def _malformed(rec: dict[str, Any]) -> str | None:
+    """What is wrong with a record's fields that the reader and the plots use, or None."""
+    kind = rec["type"]
+    a = "an" if kind[:1] in ("a", "e", "i", "o", "u") else "a"
+    if "data" in rec and not isinstance(rec["data"], dict):
+        return f"{a} '{kind}' record's 'data' must be an object"
+    if kind in ("telemetry", "setpoint"):
+        for key in ("p_W", "v_W"):
+            if rec.get(key) is not None and not _is_vec3(rec[key]):
+                return f"{a} '{kind}' record's '{key}' must be 3 numbers"
+    if kind == "trajectory" and rec.get("p_W") is not None:
+        p = rec["p_W"]
+        if not (isinstance(p, list) and all(_is_vec3(q) for q in p)):
+            return "a 'trajectory' record's 'p_W' must be a list of 3-number points"
+    if kind == "event" and isinstance(rec.get("data"), dict) and rec["data"].get("p_W") is not None:
+        if not _is_vec3(rec["data"]["p_W"]):
+            return "an 'event' record's 'data.p_W' must be 3 numbers"
+    return None
+
+
 def read_run(run_dir: str | Path) -> FlightLog:
     """Read ``run_dir/run.json`` and ``run_dir/log.jsonl``.
 
@@ -100,6 +124,8 @@ def read_run(run_dir: str | Path) -> FlightLog:
         Missing directory or files, wrong format, or a malformed record.
     """
     run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise FlightLogError(f"{run_dir}: is a file, not a run directory")
     if not run_dir.is_dir():
         raise FlightLogError(f"{run_dir}: no such run directory")
     head_path = run_dir / HEADER_NAME
@@ -113,10 +139,17 @@ def read_run(run_dir: str | Path) -> FlightLog:
         raise FlightLogError(f"{head_path}: not valid JSON ({err})") from None
     if not isinstance(header, dict) or header.get("format") != FORMAT:
         raise FlightLogError(f"{head_path}: not a {FORMAT} header")
+    for key in ("mission", "world"):
+        if header.get(key) is not None and not isinstance(header[key], dict):
+            raise FlightLogError(f"{head_path}: '{key}' must be an object, not {type(header[key]).__name__}")
     records: dict[str, list[dict[str, Any]]] = {}
     truncated = 0
-    with open(log_path, encoding="utf-8") as fh:
-        lines = fh.readlines()
+    lines: list[str] = []
+    for i, raw in enumerate(log_path.read_bytes().splitlines(keepends=True), start=1):
+        try:
+            lines.append(raw.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise FlightLogError(f"{log_path}:{i}: not UTF-8 text") from None
     for i, line in enumerate(lines, start=1):
         if not line.strip():
             continue
@@ -129,6 +162,9 @@ def read_run(run_dir: str | Path) -> FlightLog:
             raise FlightLogError(f"{log_path}:{i}: not a JSON record") from None
         if not isinstance(rec, dict) or not isinstance(rec.get("type"), str) or not isinstance(rec.get("t_s"), (int, float)):
             raise FlightLogError(f"{log_path}:{i}: a record needs a numeric 't_s' and a string 'type'")
+        problem = _malformed(rec)
+        if problem is not None:
+            raise FlightLogError(f"{log_path}:{i}: {problem}")
         records.setdefault(rec["type"], []).append(rec)
     return FlightLog(
         run_dir=run_dir,

@@ -130,3 +130,42 @@ def test_records_from_several_threads_are_each_written_whole(tmp_path):
     assert log.truncated_lines == 0
     assert len(log.of("setpoint")) == 1500 == w.records
     assert {r["source"] for r in log.of("setpoint")} == {"plan", "brake", "hold"}
+
+
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        (b"\xff\xfe{}\n", r"log.jsonl:4: not UTF-8 text"),
+        (b'{"t_s": 1, "type": "telemetry", "p_W": "abc"}\n', r"log.jsonl:4: a 'telemetry' record's 'p_W' must be 3 numbers"),
+        (b'{"t_s": 1, "type": "telemetry", "v_W": 5}\n', r"log.jsonl:4: a 'telemetry' record's 'v_W' must be 3 numbers"),
+        (b'{"t_s": 1, "type": "setpoint", "p_W": [1, 2]}\n', r"log.jsonl:4: a 'setpoint' record's 'p_W' must be 3 numbers"),
+        (b'{"t_s": 1, "type": "trajectory", "p_W": [[1, 2, 3], [1]]}\n', r"log.jsonl:4: a 'trajectory' record's 'p_W' must be a list"),
+        (b'{"t_s": 1, "type": "event", "kind": "phase", "data": "x"}\n', r"log.jsonl:4: an 'event' record's 'data' must be an object"),
+    ],
+)
+def test_a_damaged_record_names_its_line_and_what_is_wrong(tmp_path, line, message):
+    with FlightLogWriter(tmp_path / "run", {}) as w:
+        for k in range(3):
+            w.event(0.1 * k, "x")
+    with open(tmp_path / "run" / "log.jsonl", "ab") as f:
+        f.write(line)
+    with pytest.raises(FlightLogError, match=message):
+        read_run(tmp_path / "run")
+
+
+def test_a_damaged_header_or_output_is_one_clear_error(tmp_path, capsys):
+    _write(tmp_path / "run", n=5)
+    head = tmp_path / "run" / "run.json"
+    good = json.loads(head.read_text())
+    head.write_text(json.dumps({**good, "mission": "x"}))
+    with pytest.raises(FlightLogError, match="'mission' must be an object, not str"):
+        plot_run(tmp_path / "run")
+    head.write_text(json.dumps({**good, "world": {"obstacles": "x"}}))
+    with pytest.raises(FlightLogError, match=r"run.json: the world cannot be rebuilt: obstacles: input should be a valid tuple$"):
+        plot_run(tmp_path / "run")
+    head.write_text(json.dumps(good))
+    (tmp_path / "png" / "top.png").mkdir(parents=True)
+    with pytest.raises(FlightLogError, match="cannot write the plots"):
+        plot_run(tmp_path / "run", tmp_path / "png")
+    assert main(["plot", str(head)]) == 1
+    assert "is a file, not a run directory" in capsys.readouterr().err
