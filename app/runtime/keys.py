@@ -140,8 +140,13 @@ def generate_keys(keys_dir: str | Path, operator: str = DEFAULT_OPERATOR) -> lis
     authorized = base / AUTHORIZED_DIR
     if (operators / f"{operator}.key_secret").exists() or (authorized / f"{operator}.key").exists():
         raise UsageError(f"operator {operator!r} already has keys in {base}; keys are never overwritten")
-    for d in (base, operators, authorized):
-        d.mkdir(parents=True, exist_ok=True)
+    if base.exists() and not base.is_dir():
+        raise UsageError(f"{base}: is a file, not a key directory")
+    try:
+        for d in (base, operators, authorized):
+            d.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"{base}: cannot create the key directory ({err.strerror or err})") from None
     written: list[Path] = []
     if not (base / f"{SERVER_NAME}.key_secret").exists():
         pub, sec = zmq.auth.create_certificates(base, SERVER_NAME)

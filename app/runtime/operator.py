@@ -28,6 +28,7 @@ import asyncio
 import ipaddress
 import json
 import logging
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Awaitable, Mapping, Protocol, TypeVar
@@ -432,8 +433,8 @@ class ControlClient:
                 f"control address {url} is not loopback: the server requires CurveZMQ;"
                 " give --keys DIR (from `depthpilot keys`)"
             )
-        if not timeout_s > 0:
-            raise UsageError("the control timeout must be > 0 s")
+        if not (math.isfinite(timeout_s) and 0 < timeout_s <= 3600):
+            raise UsageError(f"the control timeout must be > 0 and at most 3600 s, got {timeout_s:g}")
         self.url = url
         self.timeout_s = float(timeout_s)
         self.keys = keys

@@ -250,6 +250,17 @@ def test_keys_command_writes_the_documented_layout_with_private_secrets(keys: Pa
     assert load_server_keys(d / "server.key_secret", d / "authorized").public_key == server.public_key
     with pytest.raises(UsageError, match="already has keys"):
         generate_keys(d, "alice")
+    (keys / "afile").write_text("x")
+    with pytest.raises(UsageError, match="is a file, not a key directory"):
+        generate_keys(keys / "afile", "carol")
+    with pytest.raises(UsageError, match="cannot create the key directory"):
+        generate_keys(keys / "afile" / "sub", "carol")
+
+
+@pytest.mark.parametrize("timeout", [0.0, -1.0, float("inf"), float("nan"), 1e9])
+def test_a_control_timeout_out_of_range_is_a_usage_error(timeout: float) -> None:
+    with pytest.raises(UsageError, match="the control timeout must be > 0 and at most 3600 s"):
+        ControlClient("tcp://127.0.0.1:5570", timeout_s=timeout)
 
 
 def test_missing_or_bad_key_files_are_clear_errors(tmp_path: Path, keys: Path) -> None:
