@@ -527,7 +527,8 @@ class PlannerConfig(_Model):
     """
 
     kind: PlannerKind = PlannerKind.HYBRID
-    t_s_s: Annotated[float, Strict(), Field(gt=0, le=0.5)] = 0.02
+    # 1 kHz to 2 Hz: PX4 offboard needs 2 Hz or more; faster than 1 kHz is no setpoint stream
+    t_s_s: Annotated[float, Strict(), Field(ge=0.001, le=0.5)] = 0.02
     t_h_s: PosFloat = 1.0
     t_safety_s: PosFloat = 0.9
     lqr: LqrConfig = LqrConfig()

@@ -223,6 +223,6 @@ def analyze_command(config_path: str | None, t_s_s: float | None) -> dict[str, A
         Unreadable or invalid mission file, or a bad ``--t-s``.
     """
     cfg = PlannerConfig() if config_path is None else load_mission(config_path).planner
-    if t_s_s is not None and not (math.isfinite(t_s_s) and 0 < t_s_s <= 0.5):
-        raise ConfigError(f"--t-s: must be in (0, 0.5] seconds, got {t_s_s}")
+    if t_s_s is not None and not (math.isfinite(t_s_s) and 0.001 <= t_s_s <= 0.5):
+        raise ConfigError(f"--t-s: must be in [0.001, 0.5] seconds (setpoints at 1 kHz to 2 Hz), got {t_s_s:g}")
     return analyze(cfg, t_s_s)

@@ -85,7 +85,9 @@ def test_analyze_command_reads_the_mission_planner_and_the_t_s_override(tmp_path
     assert analyze_command(None, 0.1)["K_goal"][0][0] != analyze_command(None, 0.02)["K_goal"][0][0]
 
 
-@pytest.mark.parametrize("t_s", [0.0, -1.0, 0.6, math.inf])
+@pytest.mark.parametrize("t_s", [0.0, -1.0, 0.6, math.inf, math.nan, 1e-9, 0.0009])
 def test_analyze_command_rejects_a_bad_t_s(t_s: float) -> None:
-    with pytest.raises(ConfigError):
+    # (below 1 ms the gains' numerics, not the configuration, would be blamed)
+    with pytest.raises(ConfigError, match=r"--t-s: must be in \[0.001, 0.5\] seconds"):
         analyze_command(None, t_s)
+    analyze_command(None, 0.001)
