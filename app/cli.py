@@ -221,9 +221,15 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "check":
         from app.config import check_file
 
+        # every file is checked, each bad one named on its own line
+        bad = 0
         for f in args.files:
-            print(check_file(f))
-        return 0
+            try:
+                print(check_file(f))
+            except DepthpilotError as err:
+                print(f"depthpilot: {err}", file=sys.stderr)
+                bad += 1
+        return 2 if bad else 0
     if args.command == "analyze":
         from app.planning.stability import analyze_command
 

@@ -426,7 +426,11 @@ class ReplayDepthSource:
     ) -> None:
         if not speed > 0:
             raise UsageError(f"replay speed must be > 0, got {speed}")
+        if not str(path).strip():
+            raise UsageError("depth replay: no file named (replay:FILE)")
         self.path = Path(path)
+        if self.path.is_dir():
+            raise UsageError(f"depth replay {str(self.path)!r} is a directory, not a recording (a run directory's depth.rec is one)")
         if not self.path.is_file():
             raise UsageError(f"depth replay file {str(self.path)!r} not found")
         self._speed = float(speed)

@@ -143,6 +143,8 @@ def test_the_stream_benchmark_refuses_a_priority_for_the_event_loop_streamer() -
         ("bogus:1", "expected tcp://HOST:PORT or replay:FILE"),
         ("tcp://127.0.0.1:99999", "expected tcp://HOST:PORT or replay:FILE"),
         ("replay:/nonexistent/depth.rec", "not found"),
+        ("replay:", "no file named (replay:FILE)"),
+        ("replay:/tmp", "'/tmp' is a directory, not a recording"),
     ],
 )
 def test_a_bad_depth_source_is_refused_before_a_simulator_starts(depth: str, message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:

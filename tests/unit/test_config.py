@@ -150,3 +150,12 @@ def test_a_key_given_twice_is_an_error_not_the_last_one_silently(tmp_path) -> No
     with pytest.raises(ConfigError, match="key 'limits' given twice"):
         load_mission(path)
     load_mission(write(tmp_path, "mission: obstacle_field\nplanner:\n  views: {enabled: true}\n  route: {enabled: true}\n"))
+
+
+def test_check_reports_every_file_and_fails_if_any_is_bad(tmp_path, capsys) -> None:
+    bad = write(tmp_path, "mission: figure_eight\ntimeout_s: true\n", "bad.yaml")
+    worse = write(tmp_path, "mission: figure_eight\nlaps: 0\n", "worse.yaml")
+    assert main(["check", str(bad), "missions/figure_eight.yaml", str(worse)]) == 2
+    out, err = capsys.readouterr()
+    assert "missions/figure_eight.yaml: ok" in out
+    assert "bad.yaml:2 timeout_s" in err and "worse.yaml:2 laps" in err and len(err.strip().splitlines()) == 2
