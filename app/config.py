@@ -695,6 +695,15 @@ class OperatorConfig(_Model):
     authorized_keys_dir: str | None = None
 
 
+def _no_planner_kind(planner: PlannerConfig, mission: str) -> None:
+    """Refuse a planner kind on a mission that flies none (it takes only T_s and the limits)."""
+    if planner.kind is not PlannerKind.HYBRID:
+        raise ValueError(
+            f"planner: {mission} flies its own setpoints and takes only the planner's t_s_s and limits; "
+            f"kind {planner.kind.value} applies to obstacle_field missions"
+        )
+
+
 # every mission flies at least this high above the ground (z = 0), metres
 MIN_FLIGHT_ALTITUDE_M = 0.5
 
@@ -755,6 +764,7 @@ class FigureEightMission(_MissionBase):
 
     @model_validator(mode="after")
     def _eight(self) -> "FigureEightMission":
+        _no_planner_kind(self.planner, "figure_eight")
         a, b = self.size_x_m / 2.0, self.size_y_m / 2.0
         self._inside("center_W_m", self.center_W_m)
         self._inside("size_x_m", self.center_W_m, (a, 0.0, 0.0))
@@ -798,6 +808,7 @@ class SquareGatesMission(_MissionBase):
 
     @model_validator(mode="after")
     def _gates_inside(self) -> "SquareGatesMission":
+        _no_planner_kind(self.planner, "square_gates")
         for i, g in enumerate(self.gates):
             self._inside(f"gates[{i}].center_W_m", g.center_W_m)
         return self
@@ -1109,6 +1120,16 @@ def load_world(path: str | Path) -> WorldConfig:
     return _validate(WorldConfig, data, lines)
 
 
+def _place(world: WorldConfig, path: Path, start: Any = None, goal: Any = None) -> None:
+    """Build ``world``'s obstacles as the simulator would (random fields placed), or raise its error for ``path``."""
+    from app.sim.world import World
+
+    try:
+        World.from_config(world, start_W=start, goal_W=goal)
+    except ConfigError as err:
+        raise ConfigError(f"world: {err.message}", str(path)) from None
+
+
 def check_file(path: str | Path) -> str:
     """Validate a mission, vehicle or world file; return a one-line description.
 
@@ -1119,12 +1140,18 @@ def check_file(path: str | Path) -> str:
     data, _ = load_yaml(path)
     if isinstance(data, dict) and "mission" in data:
         m = load_mission(path)
+        start = goal = None
+        if isinstance(m, ObstacleFieldMission):
+            start = m.start_W_m
+            goal = (m.goal_x_m, m.goal_y_m, m.cruise_altitude_m)
+        _place(m.world, path, start, goal)
         return f"{path}: ok (mission {m.mission}, planner {m.planner.kind.value})"
     if isinstance(data, dict) and "vehicle" in data:
         v = load_vehicle(path)
         return f"{path}: ok (vehicle {v.name})"
     if isinstance(data, dict) and ({"obstacles", "random_fields", "bounds_min_W_m", "bounds_max_W_m"} & set(data)):
         w = load_world(path)
+        _place(w, path)
         return f"{path}: ok (world, {len(w.obstacles)} obstacles, {len(w.random_fields)} random fields)"
     raise ConfigError(
         "not a depthpilot file: expected a top-level 'mission', 'vehicle' or world keys"

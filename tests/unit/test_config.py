@@ -83,6 +83,7 @@ def test_camera_default_is_a_90_degree_640x360_stream() -> None:
         ("mission: square_gates\ngates:\n  - center_W_m: [500, 0, 1.5]\n", 3, "gates[0].center_W_m", "reaches x = 500 m, outside the geofence"),
         ("mission: figure_eight\nworld:\n  bounds_min_W_m: [5, 0, 0]\n  bounds_max_W_m: [1, 9, 9]\n", 4, "world.bounds_max_W_m", "must be > bounds_min_W_m"),
         ("mission: obstacle_field\nworld:\n  random_fields:\n    - {count: 5, seed: -1}\n", 4, "world.random_fields[0].seed", "greater than or equal"),
+        ("mission: figure_eight\nplanner: {kind: apf}\n", 2, "planner", "kind apf applies to obstacle_field missions"),
     ],
 )
 def test_bad_values_name_file_line_and_field(tmp_path, text, line, field, message) -> None:
@@ -159,3 +160,9 @@ def test_check_reports_every_file_and_fails_if_any_is_bad(tmp_path, capsys) -> N
     out, err = capsys.readouterr()
     assert "missions/figure_eight.yaml: ok" in out
     assert "bad.yaml:2 timeout_s" in err and "worse.yaml:2 laps" in err and len(err.strip().splitlines()) == 2
+
+
+def test_check_places_the_random_fields_as_the_simulator_would(tmp_path, capsys) -> None:
+    p = write(tmp_path, "mission: obstacle_field\nworld: {random_fields: [{count: 50, region_min_W_m: [-0.5, -0.5], region_max_W_m: [0.5, 0.5], clear_radius_m: 3}]}\n")
+    assert main(["check", str(p)]) == 2
+    assert "world: random field 0: placed only 0 of 50 obstacles" in capsys.readouterr().err
