@@ -551,6 +551,11 @@ class Supervisor:
                         await self.vehicle.hold()
                 self.progress(f"aborted by {who}: {policy.value}")
                 await self._abort_action(policy)
+            elif v.armed and v.flight_mode is FlightMode.TAKEOFF:
+                # PX4 reports the ground until its land detector sees the climb: the
+                # vehicle may be leaving it, where a disarm would drop it
+                self.progress(f"aborted by {who} during the takeoff: landing")
+                await self.vehicle.land()
             elif v.armed:
                 self.progress(f"aborted by {who} on the ground: disarming")
                 await self.vehicle.disarm()
@@ -779,7 +784,9 @@ class Supervisor:
         self._log("safe_stop", {"reason": reason})
         await self._stop_streaming()
         v = self.vehicle.state
-        if not v.armed or v.landed_state is LandedState.ON_GROUND:
+        # (armed in TAKEOFF is taken as flying: PX4 reports the ground until its
+        # land detector sees the climb, and would go on to hover)
+        if not v.armed or (v.landed_state is LandedState.ON_GROUND and v.flight_mode is not FlightMode.TAKEOFF):
             return
         try:
             async with asyncio.timeout(60.0):

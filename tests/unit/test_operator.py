@@ -355,10 +355,12 @@ async def test_binding_all_interfaces_enforces_curve(keys: Path) -> None:
 class ScriptedVehicle:
     """A vehicle link that answers at once and records the calls (no MAVLink)."""
 
-    def __init__(self) -> None:
+    def __init__(self, takeoff_mode: FlightMode = FlightMode.HOLD) -> None:
         self.calls: list[str] = []
         self.armed = False
         self.connected = False
+        self.mode = FlightMode.HOLD
+        self.takeoff_mode = takeoff_mode  # what the autopilot reports once told to take off
 
     @property
     def state(self) -> VehicleState:
@@ -366,7 +368,7 @@ class ScriptedVehicle:
 
         return VehicleState(
             stamp_s=time.monotonic() if self.connected else 0.0, p_W=np.zeros(3), v_W=np.zeros(3), R_WB=np.eye(3),
-            armed=self.armed, flight_mode=FlightMode.HOLD, landed_state=LandedState.ON_GROUND,
+            armed=self.armed, flight_mode=self.mode, landed_state=LandedState.ON_GROUND,
             link_up=self.connected, battery_fraction=1.0,
         )
 
@@ -387,6 +389,7 @@ class ScriptedVehicle:
 
     async def takeoff(self, altitude_m: float) -> None:
         self.calls.append("takeoff")
+        self.mode = self.takeoff_mode
         await asyncio.sleep(3600)  # stays on the ground "taking off" until aborted
 
     def __getattr__(self, name: str) -> Any:
@@ -439,6 +442,22 @@ async def test_operator_arm_starts_the_mission_and_abort_on_the_ground_disarms()
     assert "disarm" in vehicle.calls and not vehicle.armed
     with pytest.raises(OperatorError, match="already ending"):
         sup.operator_abort("test")
+
+
+async def test_abort_in_the_first_moments_of_a_px4_takeoff_lands_instead_of_disarming() -> None:
+    # PX4 reports ON_GROUND in TAKEOFF until its land detector sees the climb
+    vehicle = ScriptedVehicle(takeoff_mode=FlightMode.TAKEOFF)
+    sup = Supervisor(_mission(), vehicle, wait_arm=True, abort_policy=AbortPolicy.HOLD)
+    run = asyncio.create_task(sup.run())
+    await _wait_phase(sup, "waiting_for_arm")
+    sup.operator_arm("test")
+    async with asyncio.timeout(5.0):
+        while "takeoff" not in vehicle.calls:
+            await asyncio.sleep(0.01)
+    sup.operator_abort("test")
+    report = await asyncio.wait_for(run, 5.0)
+    assert report.outcome is Outcome.ABORTED
+    assert "land" in vehicle.calls and "disarm" not in vehicle.calls
 
 
 def test_arm_is_refused_when_the_run_did_not_ask_for_it() -> None:
