@@ -59,6 +59,8 @@ __all__ = ["SimOptions", "SimServer", "run_sim", "run_camera_only", "READY_PREFI
 
 READY_PREFIX = "depthpilot-sim ready "
 _T = np.diag([1.0, -1.0, -1.0])
+# a pose stream not heard from for this long is asked for again, seconds
+POSE_STALE_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -342,7 +344,8 @@ def run_camera_only(
 
     The pose is LOCAL_POSITION_NED + ATTITUDE_QUATERNION from system 1 component 1,
     turned into F_W (x = north, y = -east, z = -down); their rates are asked for at
-    50 Hz with SET_MESSAGE_INTERVAL. Frames are stamped with the local CLOCK_MONOTONIC
+    50 Hz with SET_MESSAGE_INTERVAL at its heartbeat, and again at its heartbeats while
+    either has not been heard for POSE_STALE_S. Frames are stamped with the local CLOCK_MONOTONIC
     at the newest pose. Runs until ``stop_event`` (or SIGTERM/SIGINT).
 
     Parameters
@@ -374,7 +377,12 @@ def run_camera_only(
     next_frame = time.monotonic()
     next_beat = 0.0
     t0 = time.monotonic()
-    asked = False
+    # the pose streams are asked for at the autopilot's heartbeat, and again (at most
+    # once a second) while either is not flowing: a request or its answer may be
+    # lost, and an autopilot that restarts forgets it (PX4 sends neither stream at
+    # 50 Hz on its own)
+    next_ask = 0.0
+    last_pose = {"LOCAL_POSITION_NED": -math.inf, "ATTITUDE_QUATERNION": -math.inf}
     try:
         print(READY_PREFIX + json.dumps({"mode": "camera", "mavlink": mavlink_url, "depth": depth_url}), flush=True)
         while not stop.is_set():
@@ -388,8 +396,10 @@ def run_camera_only(
                 if msg.get_srcSystem() != 1 or msg.get_srcComponent() != 1:
                     continue
                 kind = msg.get_type()
-                if kind == "HEARTBEAT" and not asked:
-                    asked = True
+                if kind in last_pose:
+                    last_pose[kind] = now
+                if kind == "HEARTBEAT" and now >= next_ask and min(last_pose.values()) < now - POSE_STALE_S:
+                    next_ask = now + 1.0
                     for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
                         link.send(mavlink.MAVLink_command_long_message(
                             1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 20000, 0, 0, 0, 0, 0), t)

@@ -277,3 +277,75 @@ def test_camera_only_mode_publishes_depth_at_the_autopilots_pose(start_sim):
         cam.join(3.0)
         sub.close(0)
         ctx.term()
+
+
+def test_camera_only_mode_asks_again_for_a_pose_stream_that_does_not_come():
+    # an autopilot that ignores the first requests (lost, or before it restarted)
+    import socket
+    import threading
+
+    import zmq
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from app.config import WorldConfig
+    from app.perception.wire import decode_depth
+    from app.sim.server import run_camera_only
+
+    ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ap.bind(("127.0.0.1", 0))
+    ap.settimeout(0.05)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        depth_url = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    stop = threading.Event()
+    cam = threading.Thread(
+        target=run_camera_only,
+        args=(f"udpout://127.0.0.1:{ap.getsockname()[1]}", WorldConfig(), depth_url),
+        kwargs={"stop_event": stop, "install_signals": False},
+        daemon=True,
+    )
+    requests = 0
+    peer = None
+
+    def autopilot() -> None:
+        nonlocal requests, peer
+        t0, next_beat = time.monotonic(), 0.0
+        parser = mavlink.MAVLink(None)
+        while not stop.is_set():
+            now = time.monotonic()
+            if peer is not None and now >= next_beat:
+                next_beat = now + 0.2
+                ap.sendto(mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 4).pack(mav), peer)
+            if peer is not None and requests >= 4:  # the third and fourth (the second round) are answered
+                ms = int((now - t0) * 1000)
+                ap.sendto(mav.local_position_ned_encode(ms, 0.0, 0.0, -1.5, 0.0, 0.0, 0.0).pack(mav), peer)
+                ap.sendto(mav.attitude_quaternion_encode(ms, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav), peer)
+            try:
+                data, addr = ap.recvfrom(4096)
+            except socket.timeout:
+                continue
+            peer = addr
+            for msg in parser.parse_buffer(data) or []:
+                if msg.get_type() == "COMMAND_LONG" and msg.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+                    requests += 1
+
+    ap_thread = threading.Thread(target=autopilot, daemon=True)
+    ap_thread.start()
+    cam.start()
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.setsockopt(zmq.RCVTIMEO, 8000)
+    sub.connect(depth_url)
+    try:
+        frame = decode_depth(sub.recv_multipart())
+        np.testing.assert_allclose(frame.p_WB_W, [0.0, 0.0, 1.5], atol=1e-6)
+        assert requests >= 4
+    finally:
+        stop.set()
+        cam.join(3.0)
+        ap_thread.join(3.0)
+        ap.close()
+        sub.close(0)
+        ctx.term()
