@@ -452,8 +452,14 @@ class MavsdkVehicle:
             raise VehicleError(f"takeoff altitude must be in (0.3, 100] m, got {altitude_m}")
         z0 = float(self._p_W[2])
         # the autopilot keeps the parameter (PX4 saves MIS_TAKEOFF_ALT): the user's
-        # value is put back once the takeoff is over (it is read when the climb starts)
-        before = float(await self._command("read the takeoff altitude", action.get_takeoff_altitude))
+        # value is put back once the takeoff is over (it is read when the climb
+        # starts), or failed; not when the takeoff is cancelled (an abort must not
+        # wait on a parameter's round trip)
+        try:
+            before: float | None = float(await self._command("read the takeoff altitude", action.get_takeoff_altitude))
+        except VehicleError as err:
+            log.warning("the autopilot's takeoff altitude could not be read (%s); it will keep %g m", err, altitude_m)
+            before = None
         await self._command("set takeoff altitude", lambda: action.set_takeoff_altitude(float(altitude_m)))
         try:
             await self._command("takeoff", action.takeoff)
@@ -467,12 +473,20 @@ class MavsdkVehicle:
                 ),
                 self.takeoff_timeout_s,
             )
-        finally:
-            if math.isfinite(before) and before != float(altitude_m):
-                try:
-                    await self._command("restore the takeoff altitude", lambda: action.set_takeoff_altitude(before))
-                except VehicleError as err:
-                    log.warning("the autopilot keeps takeoff altitude %g m, not the %g m it had: %s", altitude_m, before, err)
+        except VehicleError:
+            await self._restore_takeoff_altitude(before, altitude_m)
+            raise
+        await self._restore_takeoff_altitude(before, altitude_m)
+
+    async def _restore_takeoff_altitude(self, before: float | None, altitude_m: float) -> None:
+        """Put the autopilot's takeoff altitude back to ``before`` (never raises)."""
+        if before is None or not math.isfinite(before) or before == float(altitude_m):
+            return
+        try:
+            action, _, _ = self._require()
+            await self._command("restore the takeoff altitude", lambda: action.set_takeoff_altitude(before))
+        except VehicleError as err:
+            log.warning("the autopilot keeps takeoff altitude %g m, not the %g m it had: %s", altitude_m, before, err)
 
     def make_link_realtime(self, priority: int) -> str | None:
         """Run libmavsdk's threads under SCHED_FIFO (:mod:`app.runtime.realtime`).
