@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Callable, TextIO
 
 from app.config import load_mission, load_world
-from app.errors import DepthpilotError, FlightLogError, UsageError, VehicleError
+from app.errors import DepthpilotError, FlightLogError, OperatorError, UsageError, VehicleError
 from app.runtime.realtime import DEFAULT_PRIORITY
 
 __all__ = ["RunArgs", "run_command", "SimProcess", "free_port", "planner_placement"]
@@ -278,7 +278,10 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     if args.world is not None:
         cfg = cfg.model_copy(update={"world": load_world(args.world)})
     operator_cfg = _operator_config(cfg.operator, args)
-    control_keys = server_keys_for(operator_cfg)  # before anything starts: bad keys fly nothing
+    try:
+        control_keys = server_keys_for(operator_cfg)  # before anything starts: bad keys fly nothing
+    except OperatorError as err:
+        raise UsageError(f"--keys {args.keys_dir}: {err}" if args.keys_dir is not None else str(err)) from None
     if args.connect is not None and args.sim_args:
         raise UsageError("simulator options only apply without --connect")
     if args.boot_delay_s is not None:

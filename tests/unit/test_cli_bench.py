@@ -210,6 +210,7 @@ def test_an_obstacle_mission_on_a_vehicle_without_a_depth_source_is_refused_befo
         (["--boot-delay", "nan"], "--boot-delay must be 0 to 600 s"),
         (["--boot-delay", "-5"], "--boot-delay must be 0 to 600 s"),
         (["--connect", "udpin://0.0.0.0:14540", "--boot-delay", "3"], "--boot-delay applies to the built-in simulator only"),
+        (["--keys", "/nonexistent-keys"], "--keys /nonexistent-keys: CURVE key file /nonexistent-keys/server.key_secret not found"),
     ],
 )
 def test_bad_simulator_options_are_refused_before_it_starts(extra: list[str], message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
