@@ -213,7 +213,7 @@ def test_an_obstacle_mission_on_a_vehicle_without_a_depth_source_is_refused_befo
         (["--keys", "/nonexistent-keys"], "--keys /nonexistent-keys: CURVE key file /nonexistent-keys/server.key_secret not found"),
     ],
 )
-def test_bad_simulator_options_are_refused_before_it_starts(extra: list[str], message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_bad_run_options_are_refused_before_the_simulator_starts(extra: list[str], message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
     run_dir = tmp_path / "run"
     assert main(["run", "missions/figure_eight.yaml", *extra, "--log", str(run_dir)]) == 2
     err = capsys.readouterr().err
