@@ -236,20 +236,35 @@ def test_sim_process_starts_prints_ready_and_exits_on_sigterm(tmp_path, free_udp
     assert final["running"] is False and final["collisions"] == 0 and final["armed"] is False
 
 
-def test_camera_only_mode_publishes_depth_at_the_autopilots_pose(start_sim):
+def _free_tcp_url() -> str:
     import socket
-    import threading
 
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp://127.0.0.1:{s.getsockname()[1]}"
+
+
+def _depth_subscriber(url: str, timeout_ms: int):
+    """(context, SUB socket) on the depth publisher at ``url``."""
     import zmq
+
+    ctx = zmq.Context()
+    sub = ctx.socket(zmq.SUB)
+    sub.setsockopt(zmq.SUBSCRIBE, b"")
+    sub.setsockopt(zmq.RCVTIMEO, timeout_ms)
+    sub.connect(url)
+    return ctx, sub
+
+
+def test_camera_only_mode_publishes_depth_at_the_autopilots_pose(start_sim):
+    import threading
 
     from app.config import CylinderSpec, WorldConfig
     from app.perception.wire import decode_depth
     from app.sim.server import run_camera_only
 
     sim = start_sim(p0_W=(1.0, 2.0, 0.0))  # the "real" autopilot: a fake PX4, no camera
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        depth_url = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    depth_url = _free_tcp_url()
     world = WorldConfig(obstacles=(CylinderSpec(center_xy_W_m=(5.0, 2.0), radius_m=0.5, height_m=4.0),))
     stop = threading.Event()
     cam = threading.Thread(
@@ -259,11 +274,7 @@ def test_camera_only_mode_publishes_depth_at_the_autopilots_pose(start_sim):
         daemon=True,
     )
     cam.start()
-    ctx = zmq.Context()
-    sub = ctx.socket(zmq.SUB)
-    sub.setsockopt(zmq.SUBSCRIBE, b"")
-    sub.setsockopt(zmq.RCVTIMEO, 3000)
-    sub.connect(depth_url)
+    ctx, sub = _depth_subscriber(depth_url, 3000)
     try:
         frame = None
         for _ in range(5):  # skip frames from before the first pose settled
@@ -284,7 +295,6 @@ def test_camera_only_mode_asks_again_for_a_pose_stream_that_does_not_come():
     import socket
     import threading
 
-    import zmq
     from pymavlink.dialects.v20 import common as mavlink
 
     from app.config import WorldConfig
@@ -295,9 +305,7 @@ def test_camera_only_mode_asks_again_for_a_pose_stream_that_does_not_come():
     ap.bind(("127.0.0.1", 0))
     ap.settimeout(0.05)
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        depth_url = f"tcp://127.0.0.1:{s.getsockname()[1]}"
+    depth_url = _free_tcp_url()
     stop = threading.Event()
     cam = threading.Thread(
         target=run_camera_only,
@@ -333,11 +341,7 @@ def test_camera_only_mode_asks_again_for_a_pose_stream_that_does_not_come():
     ap_thread = threading.Thread(target=autopilot, daemon=True)
     ap_thread.start()
     cam.start()
-    ctx = zmq.Context()
-    sub = ctx.socket(zmq.SUB)
-    sub.setsockopt(zmq.SUBSCRIBE, b"")
-    sub.setsockopt(zmq.RCVTIMEO, 8000)
-    sub.connect(depth_url)
+    ctx, sub = _depth_subscriber(depth_url, 8000)
     try:
         frame = decode_depth(sub.recv_multipart())
         np.testing.assert_allclose(frame.p_WB_W, [0.0, 0.0, 1.5], atol=1e-6)

@@ -424,8 +424,8 @@ async def test_wait_arm_runs_preflight_then_waits_and_abort_flies_nothing() -> N
     assert "arm" not in vehicle.calls
 
 
-async def test_operator_arm_starts_the_mission_and_abort_on_the_ground_disarms() -> None:
-    vehicle = ScriptedVehicle()
+async def _taking_off(vehicle: ScriptedVehicle) -> tuple[Supervisor, asyncio.Task[Any]]:
+    """A run waiting for the operator, armed by them, and in its takeoff (abort policy hold)."""
     sup = Supervisor(_mission(), vehicle, wait_arm=True, abort_policy=AbortPolicy.HOLD)
     run = asyncio.create_task(sup.run())
     await _wait_phase(sup, "waiting_for_arm")
@@ -433,6 +433,12 @@ async def test_operator_arm_starts_the_mission_and_abort_on_the_ground_disarms()
     async with asyncio.timeout(5.0):
         while "takeoff" not in vehicle.calls:
             await asyncio.sleep(0.01)
+    return sup, run
+
+
+async def test_operator_arm_starts_the_mission_and_abort_on_the_ground_disarms() -> None:
+    vehicle = ScriptedVehicle()
+    sup, run = await _taking_off(vehicle)
     with pytest.raises(OperatorError, match="not waiting for the operator's arm"):
         sup.operator_arm("test")
     assert sup.operator_abort("test")["policy"] == "hold"
@@ -447,13 +453,7 @@ async def test_operator_arm_starts_the_mission_and_abort_on_the_ground_disarms()
 async def test_abort_in_the_first_moments_of_a_px4_takeoff_lands_instead_of_disarming() -> None:
     # PX4 reports ON_GROUND in TAKEOFF until its land detector sees the climb
     vehicle = ScriptedVehicle(takeoff_mode=FlightMode.TAKEOFF)
-    sup = Supervisor(_mission(), vehicle, wait_arm=True, abort_policy=AbortPolicy.HOLD)
-    run = asyncio.create_task(sup.run())
-    await _wait_phase(sup, "waiting_for_arm")
-    sup.operator_arm("test")
-    async with asyncio.timeout(5.0):
-        while "takeoff" not in vehicle.calls:
-            await asyncio.sleep(0.01)
+    sup, run = await _taking_off(vehicle)
     sup.operator_abort("test")
     report = await asyncio.wait_for(run, 5.0)
     assert report.outcome is Outcome.ABORTED
