@@ -128,6 +128,12 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
         p_h = np.asarray(obs.vehicle.p_W, dtype=float)
         lim = self.cfg.planner.limits
         dur = move_duration_s(float(np.linalg.norm(self.start_W - p_h)), lim.v_max_m_s, lim.a_max_m_s2)
+        # the turn to face +x within the planner's yaw rate: the quintic's peak rate is
+        # 1.875 times the mean (an autopilot that booted facing elsewhere would still be
+        # turning when the planner starts, its camera looking away)
+        yaw = float(obs.vehicle.yaw_rad)
+        turn = abs(math.atan2(math.sin(yaw), math.cos(yaw)))
+        dur = max(dur, 1.875 * turn / math.radians(self.cfg.planner.escape.yaw_rate_max_deg_s))
         move = min_jerk_trajectory(obs.t_s + self.t_s_s, p_h, self.start_W, dur, self.t_s_s, obs.vehicle.yaw_rad, 0.0)
         st = ObstacleFieldState(to_start_end_s=float(move.t_s[-1]) + SETTLE_S)
         return st, (Queue(self._send(move), replace=True), Event("obstacle_field", {"step": "to_start", "start_W": self.start_W.tolist()}))

@@ -159,3 +159,20 @@ def test_takeoff_is_judged_from_the_ground_where_the_vehicle_armed():
     assert state.phase is Phase.TAKEOFF  # 0.9 m up: not yet
     state, cmds = mission.step(state, _obs(3.0, (0.0, 0.0, 0.9), armed=True, mode=FlightMode.HOLD, landed=LandedState.IN_AIR))
     assert state.phase is Phase.TO_START and any(isinstance(c, StartOffboard) for c in cmds)
+
+
+def test_the_move_to_the_start_turns_no_faster_than_the_planners_yaw_rate():
+    # an autopilot that booted facing south-west: the camera must face +x when planning starts
+    mission = ObstacleField(_cfg(), planner=ScriptedPlanner(8.0))
+    vs = VehicleState(stamp_s=5.0, p_W=np.array([0.0, 0.0, 1.5]), v_W=np.zeros(3), armed=True, flight_mode=FlightMode.OFFBOARD,
+                      landed_state=LandedState.IN_AIR, link_up=True, R_WB=_yawed(3.0))
+    _, cmds = mission.begin(Observation(5.0, vs, None, None, 0.0))
+    move = next(c for c in cmds if hasattr(c, "trajectory")).trajectory
+    rate = np.abs(np.diff(np.unwrap(move.yaw_rad))) / np.diff(move.t_s)
+    assert float(move.yaw_rad[-1]) == pytest.approx(0.0, abs=1e-9)
+    assert rate.max() <= np.radians(_cfg().planner.escape.yaw_rate_max_deg_s) * 1.01
+
+
+def _yawed(psi: float) -> np.ndarray:
+    c, s = np.cos(psi), np.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
