@@ -13,9 +13,10 @@ def _numba_cache_dir(package_dir: str, env: "dict[str, str]") -> "str | None":
 
     numba caches next to the sources, else in the user's cache directory, and
     refuses to compile a cached function when it can write to neither (a read-only
-    install with a read-only home, as in some containers). Then a directory of the
-    system's temporary one is used. None when ``NUMBA_CACHE_DIR`` is set or the
-    package directory is writable.
+    install with a read-only home, as in some containers). Then ``depthpilot/numba``
+    in the user's cache directory is used, or else a directory in the system's
+    temporary one. None when ``NUMBA_CACHE_DIR`` is set or the package directory is
+    writable.
     """
     import os
     import tempfile
