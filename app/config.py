@@ -853,10 +853,16 @@ class _LineMap:
         self.sources: dict[tuple[Any, ...], "_LineMap"] = {}
 
     def walk(self, node: yaml.Node, prefix: tuple[Any, ...] = ()) -> None:
+        """Record the line of every key and item; raise on a key given twice in one mapping (YAML keeps the last silently)."""
         self.lines.setdefault(prefix, node.start_mark.line + 1)
         if isinstance(node, yaml.MappingNode):
+            first: dict[str, int] = {}
             for key, value in node.value:
                 k = key.value if isinstance(key, yaml.ScalarNode) else str(key.value)
+                if isinstance(key, yaml.ScalarNode) and key.tag != "tag:yaml.org,2002:merge":
+                    if k in first:
+                        raise ConfigError(f"key {k!r} given twice (first on line {first[k]})", self.path, key.start_mark.line + 1)
+                    first[k] = key.start_mark.line + 1
                 self.lines[prefix + (k,)] = key.start_mark.line + 1
                 self.walk(value, prefix + (k,))
                 self.lines[prefix + (k,)] = key.start_mark.line + 1
@@ -926,32 +932,9 @@ def load_yaml(path: str | Path) -> tuple[Any, _LineMap]:
         raise ConfigError("file is empty", str(path), 1)
     try:
         lines.walk(node)
-        _no_duplicate_keys(node, str(path))
     except RecursionError:
         raise ConfigError("invalid YAML: nested too deeply", str(path)) from None
     return data, lines
-
-
-def _no_duplicate_keys(node: yaml.Node, path: str) -> None:
-    """Raise on a key given twice in one mapping (YAML would keep the last one silently)."""
-    seen: set[int] = set()
-    stack = [node]
-    while stack:
-        n = stack.pop()
-        if id(n) in seen:  # (an alias shares its anchor's node)
-            continue
-        seen.add(id(n))
-        if isinstance(n, yaml.MappingNode):
-            first: dict[str, int] = {}
-            for k, v in n.value:
-                if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
-                    line = k.start_mark.line + 1
-                    if k.value in first:
-                        raise ConfigError(f"key {k.value!r} given twice (first on line {first[k.value]})", path, line)
-                    first[k.value] = line
-                stack.append(v)
-        elif isinstance(n, yaml.SequenceNode):
-            stack.extend(n.value)
 
 
 def _format_loc(loc: tuple[Any, ...]) -> str:
