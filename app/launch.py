@@ -282,6 +282,7 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         control_keys = server_keys_for(operator_cfg)  # before anything starts: bad keys fly nothing
     except OperatorError as err:
         raise UsageError(f"--keys {args.keys_dir}: {err}" if args.keys_dir is not None else str(err)) from None
+    # the options, before a simulator starts or a run directory is made
     if args.connect is not None and args.sim_args:
         raise UsageError("simulator options only apply without --connect")
     if args.boot_delay_s is not None:
@@ -296,16 +297,14 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         parse_fault_args([v for k, v in zip(args.sim_args[::2], args.sim_args[1::2]) if k == "--fault"])
     if args.log_dir is not None and not args.log_dir.strip():
         raise UsageError("--log: the run directory's name is empty")
-    # before a simulator starts or a run directory is made
     if args.depth is not None:
         check_depth_source(args.depth, record=args.record)
-    needs_depth = cfg.mission in ("square_gates", "obstacle_field")
     if args.connect is not None:
         try:
             check_connection_url(args.connect)
         except VehicleError as err:
             raise UsageError(f"--connect: {err}") from err
-        if needs_depth and args.depth is None:
+        if cfg.mission in ("square_gates", "obstacle_field") and args.depth is None:
             raise UsageError(f"mission {cfg.mission} needs a depth source: --depth tcp://HOST:PORT or replay:FILE")
 
     run_dir = Path(args.log_dir) if args.log_dir else _default_run_dir(cfg.mission)
@@ -339,8 +338,6 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
             connect = sim.connect_url
             if depth_spec is None:
                 depth_spec = sim.depth_url
-        if needs_depth and depth_spec is None:
-            raise UsageError(f"mission {cfg.mission} needs a depth source: --depth tcp://HOST:PORT or replay:FILE")
         recorder = DepthRecorder(run_dir / "depth.rec", source=depth_spec or "") if args.record and depth_spec else None
         depth = open_depth_source(depth_spec, recorder=recorder) if depth_spec else None
         vehicle = MavsdkVehicle(connect)
