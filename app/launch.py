@@ -288,8 +288,9 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     if args.boot_delay_s is not None:
         if args.connect is not None:
             raise UsageError("--boot-delay applies to the built-in simulator only, not with --connect")
-        if not (math.isfinite(args.boot_delay_s) and 0.0 <= args.boot_delay_s <= 600.0):
-            raise UsageError(f"--boot-delay must be 0 to 600 s, got {args.boot_delay_s:g}")
+        from app.sim.server import check_boot_delay
+
+        check_boot_delay(args.boot_delay_s)
     if args.sim_args:
         # the simulator's own parser, before it starts: a typo flies nothing
         from app.sim.faults import parse_fault_args

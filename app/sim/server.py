@@ -439,6 +439,12 @@ def main(argv: list[str] | None = None) -> int:
     return cli_main(["sim", *(sys.argv[1:] if argv is None else argv)])
 
 
+def check_boot_delay(seconds: float) -> None:
+    """Raise UsageError unless ``seconds`` is a ``--boot-delay`` the simulator takes (0 to 600 s)."""
+    if not (math.isfinite(seconds) and 0.0 <= seconds <= 600.0):
+        raise UsageError(f"--boot-delay must be 0 to 600 s, got {seconds:g}")
+
+
 def options_from_args(args: Any) -> SimOptions:
     """SimOptions from the parsed ``depthpilot sim`` arguments (see app/cli.py)."""
     from app.config import ObstacleFieldMission, load_mission, load_world, load_yaml
@@ -472,8 +478,7 @@ def options_from_args(args: Any) -> SimOptions:
         except ValueError:
             raise UsageError(f"--param {item!r}: expected NAME=VALUE") from None
     depth = None if getattr(args, "no_camera", False) else args.depth
-    if not (math.isfinite(args.boot_delay) and 0.0 <= args.boot_delay <= 600.0):
-        raise UsageError(f"--boot-delay must be 0 to 600 s, got {args.boot_delay:g}")
+    check_boot_delay(args.boot_delay)
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     if args.status:
