@@ -576,7 +576,8 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, 
 
     ``p`` (M, 3): the rollouts' samples, consecutive, ``lengths`` of them each. The
     states are :func:`app.perception.kernels.check_kernel`'s (``prm`` to
-    ``block_px`` its arguments); for each sample, in the same loop, the near field's
+    ``block_px`` its arguments), checked in order up to a rollout's first COLLISION
+    (no later sample can decide; they stay -1); for each sample, in the same loop, the near field's
     kind (:meth:`app.perception.collision.CollisionChecker.near_field_kind`) and its
     offsets in the shield frame from the capture point and from its rollout's start
     (the matrix products summed in index order, where numpy's BLAS may round the
@@ -632,7 +633,8 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, 
         if states_in.shape[0] > 0:
             states[start:stop] = states_in[start:stop]
         else:
-            check_into(p[start:stop], prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, states[start:stop])
+            # up to the first COLLISION: no sample after it can decide
+            check_into(p[start:stop], prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, states[start:stop], True)
         s0, s1, s2 = p[start, 0], p[start, 1], p[start, 2]
         for a in range(start, stop):
             q0, q1, q2 = p[a, 0], p[a, 1], p[a, 2]

@@ -267,7 +267,8 @@ class RolloutCheck:
         That first sample's index in the rollout (None when FREE).
     states : (N + 1,) int8 ndarray
         Per-sample states as the checker returned them (FREE where an earlier view
-        showed a sample the frame could not).
+        showed a sample the frame could not), up to the first COLLISION; -1 (not
+        checked) after it, where no sample can decide any more.
     blind : int
         Number of leading samples in the near field (see :func:`check_rollout`).
     remembered : bool
@@ -295,7 +296,8 @@ def check_rollout(
 ) -> RolloutCheck:
     """Batch collision check of every rollout sample against one depth frame.
 
-    Samples are checked in one call; the first sample that is not FREE decides.
+    Samples are checked in one call, in order up to the first COLLISION; the first
+    sample that is not FREE decides.
     Leading samples that are OUT_OF_VIEW while they lie in the camera's near field
     (:meth:`~app.perception.collision.CollisionChecker.near_field`: the square's
     plane nearer than :func:`~app.perception.collision.near_field_depth_m`, or the

@@ -754,7 +754,13 @@ def test_the_fused_check_gives_the_verdicts_of_its_pieces(seed) -> None:
     for mem, smap in ((None, None), (PointMemory(), None), (memory, None), (memory, seen_map), (PointMemory(), seen_map), (None, seen_map)):
         states, verdicts = _composed(checker, frame, rollouts, mem, smap)
         got = check_rollouts(checker, frame, rollouts, mem, smap)
-        np.testing.assert_array_equal(np.concatenate([g.states for g in got]), states)
+        # each rollout's samples are checked up to its first COLLISION, no further
+        for g, want in zip(got, np.split(states, np.cumsum([len(r) for r in rollouts])[:-1])):
+            hit = np.flatnonzero(want == CollisionState.COLLISION)
+            if hit.size:
+                want = want.copy()
+                want[hit[0] + 1 :] = -1
+            np.testing.assert_array_equal(g.states, want)
         assert [[int(g.state), -1 if g.index is None else g.index, g.blind, int(g.remembered)] for g in got] == verdicts.tolist()
 
 
