@@ -8,8 +8,9 @@ near field, the memory's distances and the verdicts,
 :func:`check_rollouts_kernel`) is one pass, where about twenty array operations
 cost a few microseconds each whatever their size; :func:`seen_add_kernel` merges a
 frame's returns into the seen map, :func:`grow_cells_kernel` grows its cells by
-the route's inflation and :func:`route_search_kernel` is the route's A* search
-over them. All are compiled ahead of their first call (the signatures are given,
+the route's inflation, :func:`route_search_kernel` is the route's A* search
+over them and :func:`in_sight_kernel` finds its aim, the farthest point in
+straight sight. All are compiled ahead of their first call (the signatures are given,
 and the machine code is cached beside the module), allocate only their outputs and
 a few scratch arrays, and release the GIL, so the setpoint streamer's thread runs
 while they do. The arithmetic is the interpreter's, operation for operation: IEEE
@@ -892,6 +893,56 @@ def route_search_kernel(free, si, sj, jg, exit_cost, cell):  # type: ignore[no-u
         cells[k] = u
         u = pred[u]
     return dist[sink], cells
+
+
+@numba.njit(
+    numba.boolean(types.Array(numba.boolean, 2, "C", readonly=True), float64, float64, float64, float64, float64, float64, float64, float64),
+    cache=True,
+    nogil=True,
+)
+def segment_clear(blocked, x0, y0, cell, ax, ay, bx, by, skip):  # type: ignore[no-untyped-def]
+    """No ``blocked`` cell (ny, nx) on the segment a -> b (x-y, metres), past ``skip`` from a; outside the grid is clear.
+
+    The segment is sampled every half cell from ``skip`` on, and at its end: the
+    samples of ``np.arange(skip, n + cell / 2, cell / 2)`` as numpy computes them
+    (its first two values, then the first plus i times their difference), capped
+    at the length n. The grid's cell (i, j) spans x0 + j cell .. and y0 + i cell ..
+    """
+    dx, dy = bx - ax, by - ay
+    n = np.hypot(dx, dy)
+    if n <= skip:
+        return True
+    step = 0.5 * cell
+    count = int(math.ceil((n + step - skip) / step))
+    delta = (skip + step) - skip
+    ny, nx = blocked.shape
+    for k in range(count):
+        s = min(skip + k * delta if k > 0 else skip, n)
+        f = s / n
+        j = int64(math.floor((ax + f * dx - x0) / cell))
+        i = int64(math.floor((ay + f * dy - y0) / cell))
+        if i >= 0 and i < ny and j >= 0 and j < nx and blocked[i, j]:
+            return False
+    return True
+
+
+@numba.njit(
+    int64(types.Array(numba.boolean, 2, "C", readonly=True), float64, float64, float64, _in_vec, _in_mat, int64, float64),
+    cache=True,
+    nogil=True,
+)
+def in_sight_kernel(blocked, x0, y0, cell, p, path, k_end, skip):  # type: ignore[no-untyped-def]
+    """The last of the points ``path[1 .. k_end - 1]`` before the first that :func:`segment_clear` hides from ``p``; 1 when none.
+
+    ``p`` (2,) and ``path`` (M, 2): x-y, metres. The loop of
+    :func:`app.planning.route.find_route` that finds a route's aim.
+    """
+    last = 1
+    for k in range(1, k_end):
+        if not segment_clear(blocked, x0, y0, cell, p[0], p[1], path[k, 0], path[k, 1], skip):
+            break
+        last = k
+    return last
 
 
 @numba.njit(

@@ -39,7 +39,14 @@ from scipy import ndimage
 
 from app.config import RouteConfig
 from app.errors import PlanningError
-from app.planning.kernels import grow_cells_kernel, route_search_kernel, seen_add_kernel, seen_distance_kernel
+from app.planning.kernels import (
+    grow_cells_kernel,
+    in_sight_kernel,
+    route_search_kernel,
+    seen_add_kernel,
+    seen_distance_kernel,
+    segment_clear,
+)
 
 __all__ = ["Route", "SeenMap", "climb_limited", "find_route"]
 
@@ -150,29 +157,6 @@ class Route:
     direct: bool
 
 
-def _segment_clear(
-    blocked: NDArray[np.bool_],
-    x0_m: float,
-    y0_m: float,
-    cell_m: float,
-    a_W: NDArray[np.float64],
-    b_W: NDArray[np.float64],
-    skip_m: float,
-) -> bool:
-    """No blocked cell on the segment a -> b (x-y), past ``skip_m`` from a; outside the grid is clear."""
-    d = b_W - a_W
-    n = float(np.hypot(d[0], d[1]))
-    if n <= skip_m:
-        return True
-    s = np.arange(skip_m, n + 0.5 * cell_m, 0.5 * cell_m)
-    s = np.minimum(s, n)
-    pts = a_W[None, :] + (s / n)[:, None] * d[None, :]
-    j = np.floor((pts[:, 0] - x0_m) / cell_m).astype(np.int64)
-    i = np.floor((pts[:, 1] - y0_m) / cell_m).astype(np.int64)
-    inside = (i >= 0) & (i < blocked.shape[0]) & (j >= 0) & (j < blocked.shape[1])
-    return not bool(np.any(blocked[i[inside], j[inside]]))
-
-
 def find_route(
     seen: SeenMap,
     p_W: NDArray[np.float64],
@@ -247,15 +231,13 @@ def find_route(
 
     skip = cfg.inflate_m + c
     goal_xy = g[:2]
-    if _segment_clear(blocked, x0, y0, c, p, goal_xy, skip):
+    if segment_clear(blocked, x0, y0, c, float(p[0]), float(p[1]), float(goal_xy[0]), float(goal_xy[1]), skip):
         aim, direct = goal_xy, True
     else:
+        # the farthest point of the route, up to lookahead_m along it, in straight sight
         along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-        last = 1
-        for k in range(1, int(np.searchsorted(along, cfg.lookahead_m, side="right"))):
-            if not _segment_clear(blocked, x0, y0, c, p, path[k], skip):
-                break
-            last = k
+        k_end = int(np.searchsorted(along, cfg.lookahead_m, side="right"))
+        last = in_sight_kernel(blocked, x0, y0, c, p, path, k_end, skip)
         aim, direct = path[min(last, len(path) - 1)], False
     # why the climb is limited: a vehicle that escaped low toward an aim a metre
     # ahead at the goal's altitude asks rollouts steeper than the camera's vertical

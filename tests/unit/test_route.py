@@ -225,3 +225,46 @@ def test_the_seen_cells_grow_by_the_inflation_as_the_distance_transform_says(see
         want = ndimage.distance_transform_edt(~occ) * cell < radius
         got = grow_cells_kernel(ii.astype(np.int64), jj.astype(np.int64), ny, nx, cell, radius)
         np.testing.assert_array_equal(got, want)
+
+
+def _one_blocked_cell() -> np.ndarray:
+    """A 10 x 10 grid of 1 m cells from the origin, blocked only at x 5..6, y 5..6."""
+    blocked = np.zeros((10, 10), dtype=bool)
+    blocked[5, 5] = True
+    return blocked
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "skip", "clear"),
+    [
+        ((0.5, 5.5), (9.5, 5.5), 0.0, False),  # straight through the cell
+        ((0.5, 2.5), (9.5, 2.5), 0.0, True),  # beside it
+        ((5.5, 0.5), (5.5, 9.5), 0.0, False),  # across it the other way
+        ((0.5, 5.5), (5.2, 5.5), 0.0, False),  # ending inside it: the end is sampled
+        ((0.5, 5.5), (4.9, 5.5), 0.0, True),  # ending short of it
+        ((4.9, 5.5), (9.5, 5.5), 0.5, False),  # its samples start at x 5.4, inside
+        ((4.9, 5.5), (9.5, 5.5), 2.0, True),  # ... at x 6.9, past it
+        ((5.5, 5.5), (5.6, 5.5), 0.5, True),  # no longer than the skip: nothing to see
+        ((-5.0, -5.0), (-1.0, 20.0), 0.0, True),  # outside the grid is clear
+        ((-5.0, 5.5), (20.0, 5.5), 0.0, False),  # from outside, through it, out again
+    ],
+)
+def test_a_segment_is_clear_unless_a_sample_lies_in_a_blocked_cell(a, b, skip, clear) -> None:
+    from app.planning.kernels import segment_clear
+
+    assert segment_clear(_one_blocked_cell(), 0.0, 0.0, 1.0, *a, *b, skip) is clear
+
+
+def test_the_route_aims_at_its_last_point_before_the_first_out_of_sight() -> None:
+    from app.planning.kernels import in_sight_kernel
+
+    # a path up the y axis at x 0.5, then right along y 9.5. From (0.5, 0.5) the
+    # points up the axis are in sight. The sight line to (x, 9.5) runs through
+    # y 5..6 at x 0.5 + (x - 0.5) (4.5 .. 5.5) / 9: below x 4.8 for x = 7.5, into
+    # the blocked cell (x 5..6) for x = 8.5
+    path = np.array([[0.5, y + 0.5] for y in range(10)] + [[x + 0.5, 9.5] for x in range(1, 10)])
+    p = np.array([0.5, 0.5])
+    last = in_sight_kernel(_one_blocked_cell(), 0.0, 0.0, 1.0, p, path, len(path), 0.0)
+    assert path[last].tolist() == [7.5, 9.5]
+    assert in_sight_kernel(_one_blocked_cell(), 0.0, 0.0, 1.0, p, path, 12, 0.0) == 11  # the search ends there
+    assert in_sight_kernel(_one_blocked_cell(), 0.0, 0.0, 1.0, p, path, 1, 0.0) == 1  # nothing to search
