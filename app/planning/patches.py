@@ -275,7 +275,7 @@ class RolloutCheck:
         The deciding sample is a COLLISION with a remembered return (the point
         memory), not with the current image.
     recalled : int
-        Samples OUT_OF_VIEW in the frame that an earlier view showed FREE.
+        Samples checked OUT_OF_VIEW in the frame that an earlier view showed FREE.
     """
 
     state: CollisionState
