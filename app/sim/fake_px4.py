@@ -14,6 +14,8 @@ bits and HOME_POSITION) and was checked against a PX4 v1.16 SITL (SIH):
 what a client sees                     here (as on PX4 v1.16 SITL)
 =====================================  =========================================
 HEARTBEAT / ATTITUDE / ATTITUDE_QUAT.   1 / 100 / 50 Hz
+a mode change, an arming                in the next heartbeat of its 1 Hz
+                                        schedule, none sent for it
 GLOBAL_POSITION_INT / LOCAL_POS. NED    50 / 30 Hz; ODOMETRY 30 Hz
 TIMESYNC / GPS_RAW_INT                  10 / 8 Hz
 SYS_STATUS / EXTENDED_SYS_STATE         5 / 5 Hz; HOME_POSITION, BATTERY 0.5 Hz
@@ -498,7 +500,6 @@ class FakePx4:
             self.flight.hold_yaw_rad = _yaw_of(st.R_WB)
         self.mode = mode
         self.mode_history.append((t_s, mode))
-        self._next_due[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = 0.0  # PX4 announces changes promptly
 
     # ------------------------------------------------------------------ the loop
 
@@ -623,8 +624,6 @@ class FakePx4:
         self.taken_off = False
         self.landed_since_s = t
         self._log(t, why)
-        self._next_due[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = 0.0
-        self._next_due[mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE] = 0.0
 
     # ------------------------------------------------------------------ flight tasks
 
@@ -826,7 +825,6 @@ class FakePx4:
         self.landed_since_s = t
         self.failsafe = None
         self._log(t, "Armed by external command")
-        self._next_due[R.MAVLINK_MSG_ID_HEARTBEAT] = 0.0
         if self.mode == Px4Mode.TAKEOFF:
             self.flight.takeoff_start_s = t
             self.flight.takeoff_z0_m = float(self.sim.state.p_W[2])

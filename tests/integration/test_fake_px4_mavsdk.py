@@ -18,6 +18,9 @@ from app.sim.fake_px4 import DEFAULT_RATES_HZ, Px4Mode
 
 pytestmark = pytest.mark.integration
 
+# as on PX4, a mode or arming change reaches the client with the next 1 Hz heartbeat
+HEARTBEAT_WAIT_S = 3.0
+
 
 async def _north_m(client) -> float:
     return (await client.telemetry.position_velocity_ned()).position.north_m
@@ -30,10 +33,11 @@ async def _down_m(client) -> float:
 async def _take_off(client, alt_m: float = 2.5) -> None:
     await client.action.arm()
     await client.action.takeoff()
-    await client.wait_mode(FlightMode.TAKEOFF, 2.0)
-    # PX4 switches to Hold once within NAV_MC_ALT_RAD; the vehicle then settles
-    await client.wait_mode(FlightMode.HOLD, 10.0)
-    await client.wait_for(lambda: _near_alt(client, alt_m), 6.0)
+    # a short climb can end before a heartbeat shows Takeoff: wait for the air instead
+    await client.wait_for(client.telemetry.in_air, HEARTBEAT_WAIT_S)
+    await client.wait_for(lambda: _near_alt(client, alt_m), 10.0)
+    # PX4 switches to Hold once within NAV_MC_ALT_RAD
+    await client.wait_mode(FlightMode.HOLD, HEARTBEAT_WAIT_S)
 
 
 async def _near_alt(client, alt_m: float, tol_m: float = 0.15) -> bool:
@@ -54,10 +58,10 @@ async def test_mavsdk_sees_a_healthy_px4_that_rejects_arming_while_booting(start
         assert sim.px4.now_s() >= 2.0  # armable only after the boot delay
         assert await c.action.get_takeoff_altitude() == pytest.approx(2.5)
         await c.action.arm()
-        await c.wait_for(c.telemetry.armed, 2.0)
+        await c.wait_for(c.telemetry.armed, HEARTBEAT_WAIT_S)
         assert await c.telemetry.landed_state() == LandedState.ON_GROUND
         await c.action.disarm()
-        await c.wait_for(lambda: _not(c.telemetry.armed()), 2.0)
+        await c.wait_for(lambda: _not(c.telemetry.armed()), HEARTBEAT_WAIT_S)
 
 
 async def _not(coro) -> bool:
@@ -85,10 +89,11 @@ async def test_arming_in_offboard_is_rejected_until_setpoints_have_streamed(star
             await c.offboard.start()
         await c.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, 0.0, 0.0))
         await c.offboard.start()
-        await c.wait_mode(FlightMode.OFFBOARD, 1.0)  # selected while disarmed
+        assert sim.px4.mode == Px4Mode.OFFBOARD  # selected while disarmed
         if sim.px4.now_s() - sim.px4.offboard.stream_start_s < 0.8:
             with pytest.raises(ActionError):
                 await c.action.arm()
+        await c.wait_mode(FlightMode.OFFBOARD, HEARTBEAT_WAIT_S)  # and the heartbeat says so
         await asyncio.sleep(1.1)
         await c.action.arm()
         await c.wait_for(c.telemetry.armed, 2.0)
@@ -106,11 +111,11 @@ async def test_full_flight_takeoff_offboard_tracking_failsafe_return_and_disarm(
         # in the air, offboard without a 1 s setpoint stream: ACCEPTED, mode unchanged
         await c.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -2.5, 0.0))
         await c.offboard.start()  # the ACK says ACCEPTED ...
-        await asyncio.sleep(0.4)
+        await asyncio.sleep(1.2)  # more than a heartbeat period
         assert await c.telemetry.flight_mode() == FlightMode.HOLD  # ... the heartbeat does not
-        await asyncio.sleep(0.8)
+        assert sim.px4.mode == Px4Mode.HOLD
         await c.offboard.start()
-        await c.wait_mode(FlightMode.OFFBOARD, 1.0)
+        await c.wait_mode(FlightMode.OFFBOARD, HEARTBEAT_WAIT_S)
 
         # position setpoint: 2 m north
         await c.offboard.set_position_ned(PositionNedYaw(2.0, 0.0, -2.5, 0.0))
@@ -147,7 +152,7 @@ async def test_land_descends_at_land_speed_then_disarms(start_sim, mavsdk_connec
         await c.wait_healthy()
         await _take_off(c, 1.5)
         await c.action.land()
-        await c.wait_mode(FlightMode.LAND, 1.0)
+        await c.wait_mode(FlightMode.LAND, HEARTBEAT_WAIT_S)
         await asyncio.sleep(1.0)
         vz = (await c.telemetry.position_velocity_ned()).velocity.down_m_s
         assert vz == pytest.approx(0.7, abs=0.15)  # MPC_LAND_SPEED
@@ -186,6 +191,35 @@ def test_streams_come_at_px4_sitl_rates_and_answer_requests(start_sim, raw_peer)
     result, _ = peer.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
     assert result == mavlink.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint stream
     assert not sim.px4.armed
+
+
+def test_a_mode_change_waits_for_the_next_heartbeat_of_the_1_hz_schedule(start_sim, raw_peer):
+    sim = start_sim()
+    peer = raw_peer(sim.port)
+    peer.receive(0.3)
+    offboard = 6 << 16  # PX4's custom_mode: main mode in bits 16-23
+
+    def set_mode(main: int, sub: int) -> None:
+        peer.send(mavlink.MAVLink_command_long_message(
+            1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
+
+    # right after a heartbeat, three changes (disarmed, offboard is selected)
+    while not any(m.get_type() == "HEARTBEAT" for _, m in peer.receive(0.05)):
+        pass
+    t0 = time.monotonic()
+    msgs: list[tuple[float, object]] = []
+    for main, sub in ((6, 0), (4, 3), (6, 0)):
+        set_mode(main, sub)
+        msgs += peer.receive(0.2)
+    assert sim.px4.mode == Px4Mode.OFFBOARD
+    msgs += peer.receive(2.0 - (time.monotonic() - t0))
+    acks = [m for _, m in msgs if m.get_type() == "COMMAND_ACK"]
+    assert [a.result for a in acks] == [mavlink.MAV_RESULT_ACCEPTED] * 3
+    beats = [(t - t0, m.custom_mode) for t, m in msgs if m.get_type() == "HEARTBEAT"]
+    # PX4 sends no heartbeat of its own for a change: two in 2 s (three at a stretch)
+    assert 1 <= len(beats) <= 3, beats
+    assert beats[0][0] > 0.5  # none right after the commands ...
+    assert beats[0][1] == offboard  # ... the next one shows where they ended
 
 
 def test_position_target_type_mask_is_honoured(start_sim, raw_peer):

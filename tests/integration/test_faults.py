@@ -91,7 +91,7 @@ async def test_link_cut_in_offboard_engages_the_offboard_loss_failsafe(start_sim
         await c.offboard.set_position_ned(PositionNedYaw(0.0, 0.0, -1.5, 0.0))
         await asyncio.sleep(1.1)
         await c.offboard.start()
-        await c.wait_mode(FlightMode.OFFBOARD, 1.0)
+        await c.wait_mode(FlightMode.OFFBOARD, 3.0)  # the next 1 Hz heartbeat
         t_cut = sim.px4.now_s()
         sim.set_faults(FaultConfig(link_cuts=(TimeWindow(at_s=t_cut, duration_s=2.0),)))
         await asyncio.sleep(2.3)
@@ -99,5 +99,5 @@ async def test_link_cut_in_offboard_engages_the_offboard_loss_failsafe(start_sim
         t_hold = next(t for t, m in reversed(sim.px4.mode_history) if m == Px4Mode.HOLD)
         assert t_hold - t_cut == pytest.approx(1.0, abs=0.15)
         assert sim.link_faults.dropped["in"] > 10 and sim.link_faults.dropped["out"] > 100
-        await c.wait_mode(FlightMode.HOLD, 2.0)  # and the client learns it once the link is back
+        await c.wait_mode(FlightMode.HOLD, 3.0)  # and the client learns it once the link is back
         assert sim.px4.armed and -(await c.telemetry.position_velocity_ned()).position.down_m > 1.0

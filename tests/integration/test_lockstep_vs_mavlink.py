@@ -43,7 +43,7 @@ async def test_lockstep_and_mavlink_paths_fly_the_same_setpoints_to_the_same_tra
         await asyncio.sleep(1.1)
         px4.record = True
         await c.offboard.start()
-        await c.wait_mode(FlightMode.OFFBOARD, 1.0)
+        await c.wait_mode(FlightMode.OFFBOARD, 3.0)  # the next 1 Hz heartbeat
         t0 = time.monotonic()
         while (t := time.monotonic() - t0) < RUN_S:
             north = SPEED_M_S * t
