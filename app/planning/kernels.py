@@ -577,9 +577,10 @@ def check_rollouts_kernel(p, lengths, prm, table, row_table, reach, depth, x_r, 
 
     ``p`` (M, 3): the rollouts' samples, consecutive, ``lengths`` of them each. The
     states are :func:`app.perception.kernels.check_kernel`'s (``prm`` to
-    ``block_px`` its arguments), checked in order up to a rollout's first COLLISION
-    (no later sample can decide; they stay -1); for each sample, in the same loop, the near field's
-    kind (:meth:`app.perception.collision.CollisionChecker.near_field_kind`) and its
+    ``block_px`` its arguments), checked in order up to a rollout's first
+    COLLISION (no later sample can decide; they stay -1); for each sample, in the
+    same loop, the near field's kind
+    (:meth:`app.perception.collision.CollisionChecker.near_field_kind`) and its
     offsets in the shield frame from the capture point and from its rollout's start
     (the matrix products summed in index order, where numpy's BLAS may round the
     last bit otherwise). The verdicts are :func:`rollout_verdicts_kernel`'s: with a

@@ -268,3 +268,35 @@ def test_the_route_aims_at_its_last_point_before_the_first_out_of_sight() -> Non
     assert path[last].tolist() == [7.5, 9.5]
     assert in_sight_kernel(_one_blocked_cell(), 0.0, 0.0, 1.0, p, path, 12, 0.0) == 11  # the search ends there
     assert in_sight_kernel(_one_blocked_cell(), 0.0, 0.0, 1.0, p, path, 1, 0.0) == 1  # nothing to search
+
+
+def _segment_clear_numpy(blocked, x0, y0, cell, a, b, skip) -> bool:
+    """The definition: samples every half cell from ``skip`` (np.arange) and the end."""
+    d = np.subtract(b, a)
+    n = float(np.hypot(d[0], d[1]))
+    if n <= skip:
+        return True
+    s = np.minimum(np.arange(skip, n + 0.5 * cell, 0.5 * cell), n)
+    pts = np.asarray(a)[None, :] + (s / n)[:, None] * d[None, :]
+    j = np.floor((pts[:, 0] - x0) / cell).astype(np.int64)
+    i = np.floor((pts[:, 1] - y0) / cell).astype(np.int64)
+    inside = (i >= 0) & (i < blocked.shape[0]) & (j >= 0) & (j < blocked.shape[1])
+    return not bool(np.any(blocked[i[inside], j[inside]]))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_compiled_segment_test_samples_as_the_numpy_definition(seed) -> None:
+    from app.planning.kernels import segment_clear
+
+    rng = np.random.default_rng(seed)
+    blocked = rng.random((40, 60)) < 0.03
+    x0, y0, cell = -1.3, -7.1, 0.2
+    clear = 0
+    for _ in range(2000):
+        a = rng.uniform([-3.0, -9.0], [12.0, 2.0])
+        b = rng.uniform([-3.0, -9.0], [12.0, 2.0])
+        skip = float(rng.choice([0.0, 0.35, 0.45, rng.uniform(0.0, 3.0)]))
+        want = _segment_clear_numpy(blocked, x0, y0, cell, a, b, skip)
+        assert segment_clear(blocked, x0, y0, cell, *map(float, a), *map(float, b), skip) is want
+        clear += want
+    assert 100 < clear < 1900  # both answers were asked for
