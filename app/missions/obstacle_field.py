@@ -45,7 +45,7 @@ from app.planning import Goal, make_planner
 from app.planning.hybrid import BackedOut, RoutePlanned, TurnInPlace, YawScan
 from app.planning.loop import LoopModel, feedforward
 from app.planning.protocol import CollisionPredicted, GoalReached, ModeSwitch, Outcome as PlannerOutcome, PatchDiscarded, Stuck
-from app.planning.trajectory import Trajectory, TrajectorySample
+from app.planning.trajectory import Trajectory, TrajectorySample, same_point
 
 __all__ = ["ObstacleField", "ObstacleFieldState"]
 
@@ -120,7 +120,7 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
         pe = st.planned_end
         if queue_end is None or pe is None:
             return queue_end
-        if abs(float(queue_end.t_s) - pe.t_s) < 1e-6 and np.allclose(queue_end.p_W, pe.p_W, atol=1e-9):
+        if abs(float(queue_end.t_s) - pe.t_s) < 1e-6 and same_point(queue_end.p_W, pe.p_W, 1e-9):
             return pe
         return queue_end
 

@@ -157,7 +157,7 @@ from app.planning.protocol import (
 )
 from app.planning.route import Route, SeenMap, climb_limited, find_route
 from app.planning.stability import lyapunov_matrix, lyapunov_value
-from app.planning.trajectory import Trajectory, TrajectorySample
+from app.planning.trajectory import Trajectory, TrajectorySample, same_point
 from app.state import VehicleState
 
 __all__ = ["BackedOut", "FaceTurn", "HybridState", "HybridPlanner", "Mode", "Outcome", "RoutePlanned", "TurnInPlace", "YawScan"]
@@ -1025,7 +1025,7 @@ class HybridPlanner:
         return (
             queue_end is not None
             and abs(float(queue_end.t_s) - float(traj.t_s[-1])) < 0.5 * self.cfg.t_s_s
-            and bool(np.allclose(queue_end.p_W, traj.p_W[-1], atol=1e-6))
+            and same_point(queue_end.p_W, traj.p_W[-1], 1e-6)
         )
 
     def _at_rest(self, v0_W: NDArray[np.float64], v_veh_W: NDArray[np.float64]) -> bool:

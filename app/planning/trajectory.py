@@ -7,7 +7,19 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Trajectory", "TrajectorySample"]
+__all__ = ["Trajectory", "TrajectorySample", "same_point"]
+
+
+def same_point(a: NDArray[np.float64], b: NDArray[np.float64], atol_m: float) -> bool:
+    """``np.allclose(a, b, atol=atol_m)`` of two 3-vectors, without numpy's cost per call.
+
+    Called every planning step to tell whether the queue still ends where a patch
+    did; ``np.allclose`` costs tens of microseconds there. The same test (and numpy's
+    default relative tolerance, 1e-5 of ``b``) for finite coordinates; a NaN or an
+    infinite coordinate is never close here.
+    """
+    pa, pb = np.asarray(a, dtype=float).tolist(), np.asarray(b, dtype=float).tolist()
+    return all(abs(x - y) <= atol_m + 1e-5 * abs(y) for x, y in zip(pa, pb, strict=True))
 
 
 @dataclass(frozen=True, eq=False)

@@ -883,3 +883,21 @@ def test_a_check_until_free_ends_at_the_first_free_rollout_with_the_full_checks_
     # none FREE: every rollout is checked
     blocked = [rollouts[0], rollouts[3]]
     assert [v.state for v in check_rollouts(CHECKER, frame, blocked, until_free=True)] == [v.state for v in check_rollouts(CHECKER, frame, blocked)]
+
+
+def test_same_point_is_numpys_allclose_for_finite_points() -> None:
+    from app.planning.trajectory import same_point
+
+    rng = np.random.default_rng(3)
+    agree = {True: 0, False: 0}
+    for _ in range(5000):
+        a = rng.uniform(-30.0, 30.0, 3)
+        atol = float(rng.choice([1e-9, 1e-6]))
+        # off by up to a few times the tolerance, in some coordinates
+        b = a + rng.choice([0.0, 1.0], 3) * rng.uniform(-3.0, 3.0, 3) * (atol + 1e-5 * np.abs(a))
+        want = bool(np.allclose(a, b, atol=atol))
+        assert same_point(a, b, atol) is want
+        agree[want] += 1
+    assert min(agree.values()) > 500  # both answers were asked for
+    assert same_point([1.0, 2.0, 3.0], np.array([1.0, 2.0, 3.0]), 0.0)
+    assert not same_point(np.array([1.0, np.nan, 3.0]), np.array([1.0, np.nan, 3.0]), 1.0)
