@@ -96,7 +96,7 @@ async def test_arming_in_offboard_is_rejected_until_setpoints_have_streamed(star
         await c.wait_mode(FlightMode.OFFBOARD, HEARTBEAT_WAIT_S)  # and the heartbeat says so
         await asyncio.sleep(1.1)
         await c.action.arm()
-        await c.wait_for(c.telemetry.armed, 2.0)
+        await c.wait_for(c.telemetry.armed, HEARTBEAT_WAIT_S)
 
 
 async def test_full_flight_takeoff_offboard_tracking_failsafe_return_and_disarm(start_sim, mavsdk_connect):
@@ -204,8 +204,9 @@ def test_a_mode_change_waits_for_the_next_heartbeat_of_the_1_hz_schedule(start_s
             1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, 0, 0, 0, 0))
 
     # right after a heartbeat, three changes (disarmed, offboard is selected)
+    deadline = time.monotonic() + 3.0
     while not any(m.get_type() == "HEARTBEAT" for _, m in peer.receive(0.05)):
-        pass
+        assert time.monotonic() < deadline, "no heartbeat"
     t0 = time.monotonic()
     msgs: list[tuple[float, object]] = []
     for main, sub in ((6, 0), (4, 3), (6, 0)):
