@@ -213,7 +213,7 @@ def check_rows(q_W, rows, prm, table, row_table, reach, depth, x_r, y_r, log2, b
 
     For the compiled loops that check points in passes of their own. With
     ``until_collision`` the rows are checked in order and the first COLLISION ends
-    the pass (the rows after it are left as they were). Returns the rows checked.
+    the pass (the rows after it are left as they were).
     """
     H, W = depth.shape
     fx, fy, cx, cy = prm[P_CAM], prm[P_CAM + 1], prm[P_CAM + 2], prm[P_CAM + 3]
@@ -355,14 +355,13 @@ def check_rows(q_W, rows, prm, table, row_table, reach, depth, x_r, y_r, log2, b
                     break
         out[m] = res
         if until_collision and res == _COLLISION:
-            return ii + 1
-    return rows.shape[0]
+            return
 
 
 @numba.njit(cache=True, nogil=True)
 def check_into(q_W, prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, out, until_collision=False):  # type: ignore[no-untyped-def]
-    """:func:`check_kernel` into ``out`` (N,) int8, for the fused loops that call it; :func:`check_rows`'s count."""
-    return check_rows(q_W, np.arange(q_W.shape[0]), prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, out, until_collision)
+    """:func:`check_kernel` into ``out`` (N,) int8, for the fused loops that call it."""
+    check_rows(q_W, np.arange(q_W.shape[0]), prm, table, row_table, reach, depth, x_r, y_r, log2, block_px, out, until_collision)
 
 
 @numba.njit(int8[::1](_in(float64, 2), *CHECK_INPUT_TYPES), cache=True, nogil=True, error_model="numpy")
