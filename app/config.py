@@ -349,6 +349,21 @@ class EscapeConfig(_Model):
     # patch cut where it passes keeps its checked tail for a stop (0: stop at the
     # escape point, the thesis)
     pass_carry_m: NonNegFloat = 1.0
+    # before the escape search: when the active rollout collides, the GOAL law is
+    # rolled out again toward its aim turned about the rollout's start by +-each of
+    # these angles (degrees, increasing, in (0, 90]; each pair toward the goal line
+    # first), and the first FREE one is flown in GOAL, at speed, with no stop at an
+    # escape point (empty: off, the thesis; docs/results.md, "Turned aims")
+    turn_aim_deg: tuple[Annotated[float, Strict(), Field(gt=0.0, le=90.0, allow_inf_nan=False)], ...] = ()
+
+    @model_validator(mode="after")
+    def _turns(self) -> "EscapeConfig":
+        a = self.turn_aim_deg
+        if len(a) > 8:
+            raise ValueError(f"turn_aim_deg: at most 8 angles, got {len(a)}")
+        if any(b <= x for x, b in zip(a, a[1:])):
+            raise ValueError("turn_aim_deg: the angles must increase")
+        return self
 
     @classmethod
     def thesis(cls) -> "EscapeConfig":

@@ -42,7 +42,7 @@ from app.missions.base import (
 )
 from app.perception.camera import CameraModel
 from app.planning import Goal, make_planner
-from app.planning.hybrid import BackedOut, RoutePlanned, TurnInPlace, YawScan
+from app.planning.hybrid import AimTurned, BackedOut, RoutePlanned, TurnInPlace, YawScan
 from app.planning.loop import LoopModel, feedforward
 from app.planning.protocol import CollisionPredicted, GoalReached, ModeSwitch, Outcome as PlannerOutcome, PatchDiscarded, Stuck
 from app.planning.trajectory import Trajectory, TrajectorySample, same_point
@@ -187,6 +187,8 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
                 cmds.append(Event("backout", {"mode": ev.mode.value, "p_to_W": ev.p_to_W, "length_m": ev.length_m}))
             elif isinstance(ev, RoutePlanned):
                 cmds.append(Event("route", {"aim_W": ev.aim_W, "length_m": ev.length_m, "direct": ev.direct}))
+            elif isinstance(ev, AimTurned):
+                cmds.append(Event("aim_turned", {"mode": ev.mode.value, "angle_deg": ev.angle_deg, "aim_W": ev.aim_W}))
         if patch is not None:
             st = replace(st, patches=st.patches + 1, planned_end=patch.end())
             cmds.append(Queue(self._send(patch), replace=True))

@@ -12,7 +12,10 @@
   Inv(ESCAPE): not at the escape point at rest, and (with
   ``escape.exit_when_goal_free``) the GOAL rollout from the planned state not FREE.
 * E and G:
-  - GOAL -> ESCAPE when a collision is predicted in the rollout;
+  - GOAL -> ESCAPE when a collision is predicted in the rollout (with
+    ``escape.turn_aim_deg``, an extension off by default, only when no GOAL
+    rollout toward the aim turned by one of those angles is FREE either: that one
+    is flown in GOAL, and from ESCAPE it is a jump to GOAL; event :class:`AimTurned`);
   - ESCAPE -> GOAL at the escape point (within ``goal_tolerance_m``) at about zero
     velocity (speed <= ``stop_speed_m_s``): the thesis's guard;
   - ESCAPE -> GOAL (an extension, ``escape.pass_carry_m`` > 0) where the planned
@@ -160,7 +163,7 @@ from app.planning.stability import lyapunov_matrix, lyapunov_value
 from app.planning.trajectory import Trajectory, TrajectorySample, same_point
 from app.state import VehicleState
 
-__all__ = ["BackedOut", "FaceTurn", "HybridState", "HybridPlanner", "Mode", "Outcome", "RoutePlanned", "TurnInPlace", "YawScan"]
+__all__ = ["AimTurned", "BackedOut", "FaceTurn", "HybridState", "HybridPlanner", "Mode", "Outcome", "RoutePlanned", "TurnInPlace", "YawScan"]
 
 _LAW = {Mode.GOAL: LawMode.GOAL, Mode.ESCAPE: LawMode.ESCAPE}
 # spacing of the remembered flown path (the trail a back-out retraces), metres, and
@@ -234,6 +237,25 @@ class FaceTurn(TurnInPlace):
 @dataclass(frozen=True, eq=False)
 class YawScan(TurnInPlace):
     """No admissible patch at rest: the planner turns in place to look elsewhere."""
+
+
+@dataclass(frozen=True, eq=False)
+class AimTurned(Event):
+    """A predicted collision avoided by the GOAL law toward its aim turned (``escape.turn_aim_deg``).
+
+    Attributes
+    ----------
+    mode : Mode
+        The mode the collision was predicted in (GOAL after the step).
+    angle_deg : float
+        The turn of the aim about the rollout's start, degrees (positive to the left).
+    aim_W : (3,) ndarray
+        The turned aim the rollout flown converges to, metres in F_W.
+    """
+
+    mode: Mode
+    angle_deg: float
+    aim_W: NDArray[np.float64]
 
 
 @dataclass(frozen=True, eq=False)
@@ -705,6 +727,18 @@ class HybridPlanner:
                 assert index is not None
                 q_c = rollouts[hit].p_W[index]
                 events.append(CollisionPredicted(now, plans[hit][0], index, q_c.copy()))
+                turned = self._turned(state, frame, t0, p0, v0, a0, aim)
+                if turned is not None:
+                    # flown in GOAL at speed instead of an escape point's search
+                    rollout, verdict, angle = turned
+                    events.append(AimTurned(now, state.mode, angle, rollout.reference_W.copy()))
+                    if state.mode is not Mode.GOAL:
+                        events.append(self._switch(now, state, Mode.GOAL, x0, aim))
+                        state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+                    faced = self._face(state, now, t0, p0, v0, v_veh, yaw0, rollout, verdict.blind, events)
+                    if faced is not None:
+                        return faced
+                    return self._accept(state, now, rollout, yaw0, events)
                 memory = self._recall(state, now)
                 if state.mode is Mode.ESCAPE and verdicts[-1].state is CollisionState.COLLISION:
                     # the way to this escape point is blocked: remember it as a dead end
@@ -1082,6 +1116,45 @@ class HybridPlanner:
         """The remembered dead-end escape points younger than ``escape.memory_s``."""
         keep_s = self.cfg.escape.memory_s
         return tuple(m for m in state.memory if now - m[0] < keep_s)
+
+    def _turned(
+        self,
+        state: HybridState,
+        frame: DepthFrame,
+        t0_s: float,
+        p0_W: NDArray[np.float64],
+        v0_W: NDArray[np.float64],
+        a0_W: NDArray[np.float64] | None,
+        aim_W: NDArray[np.float64],
+    ) -> tuple[Rollout, RolloutCheck, float] | None:
+        """The first FREE GOAL rollout toward ``aim_W`` turned about ``p0_W`` by +-each ``escape.turn_aim_deg``.
+
+        (rollout, its check, the turn in degrees), or None when none is FREE (or none
+        is configured). The aim is turned in the horizontal plane, at its distance
+        and altitude; of each pair of turns, the one to the goal line's side comes
+        first (to the left, toward +y, from on or right of the line y = y_g, as for
+        an aim ahead along +x). The rollouts are checked in one batch, as the
+        active law's is: frame, point memory, seen map and earlier views.
+        """
+        turns = self.cfg.escape.turn_aim_deg
+        if not turns:
+            return None
+        d_x, d_y = float(aim_W[0] - p0_W[0]), float(aim_W[1] - p0_W[1])
+        left = float(p0_W[1]) <= float(state.goal.p_W[1])
+        angles = [a for deg in turns for a in ((deg, -deg) if left else (-deg, deg))]
+        refs = []
+        for deg in angles:
+            c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+            ref = aim_W.copy()
+            ref[0] = p0_W[0] + c * d_x - s * d_y
+            ref[1] = p0_W[1] + s * d_x + c * d_y
+            refs.append(ref)
+        rollouts = self.engine.rollouts(LawMode.GOAL, t0_s, p0_W, v0_W, refs, a0_W=a0_W)
+        verdicts = self._check(state, frame, rollouts, until_free=True)  # the first FREE one is flown
+        for rollout, verdict, deg in zip(rollouts, verdicts, angles):
+            if verdict.state is CollisionState.FREE:
+                return rollout, verdict, deg
+        return None
 
     def _escape(
         self,

@@ -84,6 +84,11 @@ def test_camera_default_is_a_90_degree_640x360_stream() -> None:
         ("mission: figure_eight\nworld:\n  bounds_min_W_m: [5, 0, 0]\n  bounds_max_W_m: [1, 9, 9]\n", 4, "world.bounds_max_W_m", "must be > bounds_min_W_m"),
         ("mission: obstacle_field\nworld:\n  random_fields:\n    - {count: 5, seed: -1}\n", 4, "world.random_fields[0].seed", "greater than or equal"),
         ("mission: figure_eight\nplanner: {kind: apf}\n", 2, "planner", "kind apf applies to obstacle_field missions"),
+        ("mission: obstacle_field\nplanner:\n  escape:\n    turn_aim_deg: [30, 15]\n", 4, "planner.escape.turn_aim_deg", "the angles must increase"),
+        ("mission: obstacle_field\nplanner:\n  escape:\n    turn_aim_deg: [0, 15]\n", 4, "planner.escape.turn_aim_deg[0]", "greater than 0"),
+        ("mission: obstacle_field\nplanner:\n  escape:\n    turn_aim_deg: [15, 95]\n", 4, "planner.escape.turn_aim_deg[1]", "less than or equal to 90"),
+        ("mission: obstacle_field\nplanner:\n  escape:\n    turn_aim_deg: [5, 10, 15, 20, 25, 30, 35, 40, 45]\n", 4, "planner.escape.turn_aim_deg", "at most 8 angles, got 9"),
+        ("mission: obstacle_field\nplanner:\n  escape:\n    turn_aim_deg: 30\n", 4, "planner.escape.turn_aim_deg", "valid tuple"),
     ],
 )
 def test_bad_values_name_file_line_and_field(tmp_path, text, line, field, message) -> None:

@@ -24,7 +24,7 @@ from app.errors import PlanningError
 from app.perception.camera import CameraModel, DepthFrame
 from app.perception.collision import CollisionState
 from app.perception.escape import EscapeDirection, EscapeResult
-from app.planning.hybrid import BackedOut, FaceTurn, HybridPlanner, RoutePlanned, YawScan
+from app.planning.hybrid import AimTurned, BackedOut, FaceTurn, HybridPlanner, RoutePlanned, YawScan
 from app.planning.lqr import LawMode
 from app.planning.patches import check_rollout, stop_along, stop_fits
 from app.planning.protocol import (
@@ -227,6 +227,73 @@ def test_predicted_collision_switches_to_escape_with_the_lyapunov_difference() -
     assert abs(s.reference_W[1]) > 0.5 or abs(s.reference_W[2] - 1.5) > 0.5
     assert patch is not None
     assert np.linalg.norm(patch.p_W[-1] - s.reference_W) < np.linalg.norm(p0 - s.reference_W)
+
+
+def _turning(turns, cfg: PlannerConfig = STILL) -> HybridPlanner:
+    return _planner(cfg.model_copy(update={"escape": cfg.escape.model_copy(update={"turn_aim_deg": turns})}))
+
+
+@pytest.mark.parametrize("box_y, angle", [(0.0, 45.0), (0.5, -45.0), (-0.5, 45.0)])
+def test_a_collision_ahead_is_flown_past_in_goal_toward_the_aim_turned_to_a_free_side(box_y: float, angle: float) -> None:
+    # the box ahead of the predicted-collision test, 1 m wide (2 m when shifted off
+    # the line); 15 and 30 deg still collide, 45 deg passes on the side that is free
+    # (on the goal line, the left one first)
+    pl = _turning((15.0, 30.0, 45.0))
+    st = pl.initial_state(_vs(0.0), GOAL)
+    p0, v0 = np.array([0.5, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
+    size = (0.5, 1.0, 4.0) if box_y == 0.0 else (0.5, 2.0, 4.0)
+    frame = _render((0, 0, 1.5), boxes=[((3.0, box_y, 1.5), size)])
+    st2, patch, events = pl.step(st, _vs(1.0), frame, _qe(1.2, p0, v0))
+    assert st2.mode is Mode.GOAL and st2.switches == 0 and st2.escape is None
+    assert not any(isinstance(e, ModeSwitch) for e in events)
+    assert sum(isinstance(e, CollisionPredicted) for e in events) == 1
+    (turn,) = [e for e in events if isinstance(e, AimTurned)]
+    assert turn.mode is Mode.GOAL and turn.angle_deg == angle
+    # hand: the goal point turned about the rollout's start, at its distance and altitude
+    a = math.radians(angle)
+    np.testing.assert_allclose(turn.aim_W, [0.5 + 11.5 * math.cos(a), 11.5 * math.sin(a), 1.5], atol=1e-12)
+    # what is flown is the GOAL rollout toward it, checked FREE, from the queued end
+    r = pl.engine.rollout(LawMode.GOAL, 1.2, p0, v0, turn.aim_W, a0_W=np.zeros(3))
+    assert check_rollout(pl.checker, frame, r).state is CollisionState.FREE
+    assert patch is not None
+    np.testing.assert_allclose(patch.p_W, r.p_W[1 : len(patch) + 1])
+    assert math.copysign(1.0, float(patch.v_W[-1, 1])) == math.copysign(1.0, angle)
+    np.testing.assert_allclose(st2.reference_W, GOAL.p_W)  # the law's reference is still the goal
+
+
+def test_turns_that_all_collide_leave_the_escape_search_to_decide() -> None:
+    frame = _render((0, 0, 1.5), boxes=[((3.0, 0.0, 1.5), (0.5, 1.0, 4.0))])
+    p0, v0 = np.array([0.5, 0.0, 1.5]), np.array([1.5, 0.0, 0.0])
+    outs = []
+    for turns in [(), (15.0, 30.0)]:
+        pl = _turning(turns)
+        st2, patch, events = pl.step(pl.initial_state(_vs(0.0), GOAL), _vs(1.0), frame, _qe(1.2, p0, v0))
+        assert st2.mode is Mode.ESCAPE and not any(isinstance(e, AimTurned) for e in events)
+        outs.append((st2.reference_W, patch.p_W))
+    # the same escape as with no turns configured
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
+def test_in_escape_a_blocked_way_to_the_escape_point_is_left_for_goal_toward_a_turned_aim() -> None:
+    # the escape point lies behind the box: its rollout and the GOAL one both collide
+    p, v = np.array([0.5, 0.0, 1.5]), np.array([1.0, 0.0, 0.0])
+    frame = _render(p, boxes=[((3.0, 0.0, 1.5), (0.5, 1.0, 4.0))])
+    pl = _turning((45.0,))
+    st2, patch, events = pl.step(_escape_state(pl, (4.0, 0.0, 1.5)), _vs(2.0, p), frame, _qe(2.0, p, v))
+    (turn,) = [e for e in events if isinstance(e, AimTurned)]
+    (sw,) = [e for e in events if isinstance(e, ModeSwitch)]
+    assert turn.mode is Mode.ESCAPE and turn.angle_deg == 45.0
+    assert (sw.source, sw.target) == (Mode.ESCAPE, Mode.GOAL)
+    np.testing.assert_allclose(sw.reference_W, GOAL.p_W)
+    assert st2.mode is Mode.GOAL and st2.escape is None and st2.switches == 1
+    r = pl.engine.rollout(LawMode.GOAL, 2.0, p, v, turn.aim_W, a0_W=np.zeros(3))
+    assert patch is not None
+    np.testing.assert_allclose(patch.p_W, r.p_W[1 : len(patch) + 1])
+    # without turns the planner stays in ESCAPE (toward another escape point)
+    pl0 = _turning(())
+    st3, _, events = pl0.step(_escape_state(pl0, (4.0, 0.0, 1.5)), _vs(2.0, p), frame, _qe(2.0, p, v))
+    assert st3.mode is Mode.ESCAPE and not any(isinstance(e, AimTurned) for e in events)
 
 
 @pytest.mark.parametrize("blocked", [False, True])

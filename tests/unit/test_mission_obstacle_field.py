@@ -17,6 +17,7 @@ from app.missions import make_mission
 from app.missions.base import Arm, Finish, Observation, Outcome, Phase, StartOffboard, Takeoff
 from app.missions.obstacle_field import START_OFFSET_MAX_M, ObstacleField
 from app.planning import ApfPlanner, HybridPlanner
+from app.planning.hybrid import AimTurned
 from app.planning.protocol import Mode, ModeSwitch, Outcome as POutcome, Stuck, StuckReason
 from app.planning.trajectory import Trajectory
 from app.state import FlightMode, LandedState, VehicleState
@@ -84,6 +85,26 @@ def test_reaching_the_goal_plane_reports_switches_and_stability_checks():
     assert 1.5 + 8.0 + 1.5 - 0.3 <= r["path_length_m"] <= 1.5 + 8.0 + 1.5 + 2.0
     assert 7.7 <= max(p[0] for p in log["p"]) <= 9.0  # reached the plane (PX4 overshoots a little)
     assert [e[2]["target"] for e in log["events"] if e[1] == "mode_switch"] == ["escape", "goal"]
+
+
+class _TurningPlanner(ScriptedPlanner):
+    """The scripted flight, reporting one turned aim on its way."""
+
+    def step(self, state, vs, frame, queue_end):
+        state, patch, events = super().step(state, vs, frame, queue_end)
+        if float(vs.p_W[0]) > 1.0 and not getattr(self, "_turned", False):
+            self._turned = True
+            events = events + (AimTurned(vs.stamp_s, Mode.GOAL, -30.0, np.array([9.0, -4.0, 1.5])),)
+        return state, patch, events
+
+
+def test_a_turned_aim_is_logged_with_its_angle_and_aim():
+    cfg = _cfg()
+    finish, _, log = fly(ObstacleField(cfg, planner=_TurningPlanner(cfg.goal_x_m)), t_max_s=60.0)
+    assert finish is not None and finish.outcome is Outcome.SUCCESS
+    (turn,) = [e[2] for e in log["events"] if e[1] == "aim_turned"]
+    assert turn["mode"] == "goal" and turn["angle_deg"] == -30.0
+    np.testing.assert_array_equal(turn["aim_W"], [9.0, -4.0, 1.5])
 
 
 def test_a_stuck_planner_ends_in_stuck_after_landing():
