@@ -26,9 +26,10 @@
 # returns, and, where the frame cannot show a sample (the drag pitches the camera
 # down at cruise, a turn takes a rollout out of its side), in the frames of the last
 # 3 s (planner.views): space one of them showed free counts free.
-# For fast flights, `planner: {escape: {turn_aim_deg: [15.0, 30.0, 45.0]}}` flies a
-# predicted collision past in GOAL toward the aim turned by one of those angles,
-# before an escape point is searched (off by default; docs/results.md, "Turned aims").
+# `planner: {escape: {turn_aim_deg: [15.0, 30.0, 45.0]}}` flies a predicted
+# collision past in GOAL toward the aim turned by one of those angles, before an
+# escape point is searched: shorter flights at 3-6 m/s, not fewer contacts there
+# (off by default; docs/results.md, "Turned aims, and 60 worlds at speed").
 # To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
 #                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0,
