@@ -271,6 +271,7 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     from app.runtime.supervisor import Supervisor
     from app.runtime.vehicle import MavsdkVehicle, check_connection_url
 
+    from app.runtime.collector import CollectorWatch, freeze_heap
     from app.runtime.operator import ControlServer, serve_during, server_keys_for
 
     cfg = load_mission(args.mission)
@@ -362,7 +363,10 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
             finally:
                 await vehicle.close()
 
-        report = asyncio.run(fly())
+        # everything is built: keep the startup heap out of the collector's passes
+        heap = freeze_heap()
+        with CollectorWatch() as collector:
+            report = asyncio.run(fly())
         flown = True
         if recorder is not None:
             recorder.close()
@@ -387,6 +391,8 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         pass
     # failsafe and bad-input counters (depth received/accepted/stale/malformed, fence clips)
     result["health"] = supervisor.health()
+    # the cycle collector's passes in the run, after the startup heap was frozen
+    result["collector"] = {"frozen_objects": heap.frozen_objects, "freeze_ms": round(heap.collect_ms, 1), **collector.summary()}
     (run_dir / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     if not args.json:
         progress(f"outcome: {result['outcome']}  ({run_dir})")

@@ -37,6 +37,7 @@ from typing import Any, Callable, Protocol
 
 from app.errors import DepthpilotError
 from app.missions.base import Observation
+from app.runtime.collector import freeze_heap
 
 __all__ = ["StepReply", "Stepper", "ThreadStepper", "ProcessStepper", "StepperError"]
 
@@ -139,6 +140,7 @@ def _child_main(conn: Connection, factory: Callable[[], Any], nice: int) -> None
     except Exception as exc:  # the parent reports it; nothing flies yet
         conn.send(("error", _portable(exc)))
         return
+    freeze_heap()  # the step's own process: no full pass over the startup heap mid-flight
     conn.send(("ready", os.getpid()))
     frame = None
     while True:
