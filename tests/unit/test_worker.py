@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 from dataclasses import dataclass
@@ -47,7 +48,8 @@ class CountingMission:
         seq = -1 if obs.frame is None else obs.frame.seq
         depth = 0.0 if obs.frame is None else float(np.nansum(obs.frame.depth_m))
         state = CountState(state.steps + 1, state.frames_seen + (seq,), depth, Phase("counting"))
-        return state, (Event("count", {"steps": state.steps, "seq": seq, "depth_sum": depth, "pid": os.getpid()}),)
+        data = {"steps": state.steps, "seq": seq, "depth_sum": depth, "pid": os.getpid(), "frozen": gc.get_freeze_count()}
+        return state, (Event("count", data),)
 
     def describe(self, state: CountState, obs: Observation) -> str:
         return f"{state.steps} steps"
@@ -88,6 +90,8 @@ async def test_the_child_keeps_the_state_and_sees_each_frame_once_sent() -> None
     assert {d["pid"] for d in data} == {stepper.pid} and stepper.pid != os.getpid()
     assert replies[-1].phase == "counting" and replies[-1].describe == "5 steps"
     assert all(r.compute_ms >= 0.0 for r in replies)
+    # the child froze its startup heap (numpy and the rest) before its first step
+    assert data[0]["frozen"] > 10_000
 
 
 async def test_a_mission_error_in_the_child_is_raised_as_itself() -> None:
@@ -143,7 +147,8 @@ async def test_the_thread_stepper_answers_the_same() -> None:
         for _ in range(3):
             a, b = await thread.step(_obs(frame=f)), await proc.step(_obs(frame=f))
             da, db = dict(a.commands[0].data), dict(b.commands[0].data)
-            da.pop("pid"), db.pop("pid")
+            for d in (da, db):
+                d.pop("pid"), d.pop("frozen")  # the process's own, not the mission's
             assert da == db and a.phase == b.phase and a.describe == b.describe
     finally:
         await proc.close()
