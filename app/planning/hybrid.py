@@ -576,6 +576,13 @@ class HybridPlanner:
             reference_W=np.asarray(new_reference_W, dtype=float).copy(),
         )
 
+    def _to_goal(
+        self, stamp_s: float, state: HybridState, x_s: NDArray[np.float64], aim: NDArray[np.float64], events: list[Event]
+    ) -> HybridState:
+        """The jump to GOAL toward ``aim`` from ``x_s``: its switch event appended, the state in GOAL."""
+        events.append(self._switch(stamp_s, state, Mode.GOAL, x_s, aim))
+        return _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+
     # ------------------------------------------------------------------ protocol
 
     def initial_state(self, vehicle_state: VehicleState, goal: Goal) -> HybridState:
@@ -677,8 +684,7 @@ class HybridPlanner:
             done = _evolve(state, mode=Mode.DONE, outcome=Outcome.SUCCESS, switches=state.switches + 1)
             return done, None, tuple(events)
         if state.mode is Mode.ESCAPE and self._escape_done(state, p0, v0):
-            events.append(self._switch(now, state, Mode.GOAL, x0, aim))
-            state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+            state = self._to_goal(now, state, x0, aim, events)
 
         if frame is None:
             events.append(PatchDiscarded(now, state.mode, DiscardReason.NO_FRAME))
@@ -697,8 +703,7 @@ class HybridPlanner:
             rollout = rollouts[free[0]]
             if mode is not state.mode:
                 # G(ESCAPE -> GOAL), path form: the way on to the goal is checked FREE
-                events.append(self._switch(now, state, Mode.GOAL, x0, aim))
-                state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+                state = self._to_goal(now, state, x0, aim, events)
         else:
             # the active law's collision decides where to search; else the GOAL one's
             hit = next((i for i in reversed(range(len(plans))) if verdicts[i].state is CollisionState.COLLISION), None)
@@ -733,8 +738,7 @@ class HybridPlanner:
                     rollout, verdict, angle = turned
                     events.append(AimTurned(now, state.mode, angle, rollout.reference_W.copy()))
                     if state.mode is not Mode.GOAL:
-                        events.append(self._switch(now, state, Mode.GOAL, x0, aim))
-                        state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+                        state = self._to_goal(now, state, x0, aim, events)
                     faced = self._face(state, now, t0, p0, v0, v_veh, yaw0, rollout, verdict.blind, events)
                     if faced is not None:
                         return faced
@@ -873,8 +877,7 @@ class HybridPlanner:
         verdict = self._check(state, frame, [rollout])[0]
         if verdict.state is not CollisionState.FREE:
             return None
-        events.append(self._switch(now, state, Mode.GOAL, _state_vector(s.p_W, s.v_W), aim))
-        state = _evolve(state, mode=Mode.GOAL, reference_W=aim, escape=None, switches=state.switches + 1)
+        state = self._to_goal(now, state, _state_vector(s.p_W, s.v_W), aim, events)
         return self._accept(state, now, rollout, yaw0, events)
 
     # ------------------------------------------------------------------ helpers
