@@ -303,6 +303,7 @@ async def _fly(
 
     from app.config import PlannerConfig
     from app.missions.base import Observation
+    from app.runtime.collector import freeze_heap
     from app.runtime.depth import ZmqDepthSource
     from app.runtime.streamer import SetpointStreamer, TrajectoryQueue, hold_sample
     from app.runtime.vehicle import MavsdkVehicle
@@ -329,6 +330,7 @@ async def _fly(
         if priority is not None:
             link_refused = vehicle.make_link_realtime(priority)
         await depth.start()
+        freeze_heap()  # as depthpilot run does before its flight
         stream_task = asyncio.create_task(streamer.run(hold_sample(time.monotonic(), p0, 0.0)))
         t_end = time.monotonic() + duration_s
         while time.monotonic() < t_end:
