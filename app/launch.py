@@ -10,6 +10,7 @@ and hands the runtime the URLs.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime as _dt
 import json
 import math
@@ -19,10 +20,11 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import Any, Callable, Iterator, TextIO
 
 from app.config import load_mission, load_world
 from app.errors import DepthpilotError, FlightLogError, OperatorError, UsageError, VehicleError
@@ -264,15 +266,34 @@ def _result_json(cfg: Any, report: Any, sim_status: dict[str, Any] | None, run_d
     return out
 
 
+@contextlib.contextmanager
+def notice_if_slow(say: Callable[[], None], after_s: float) -> Iterator[None]:
+    """Run the body; if it has not ended after ``after_s`` seconds, call ``say`` once (from a timer thread)."""
+    timer = threading.Timer(after_s, say)
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+# the planner's compiled loops load from numba's cache in about 3 s; on the first
+# run after an install they are compiled first (about 80 s on 2 cores)
+_SLOW_IMPORT_S = 8.0
+_COMPILING = "loading the planner: the first run after an install compiles its loops first (a minute or two)"
+
+
 def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     """What ``depthpilot run`` does; returns the exit code (0 only for success)."""
-    from app.flightlog.writer import FlightLogWriter
-    from app.runtime.depth import DepthRecorder, check_depth_source, open_depth_source
-    from app.runtime.supervisor import Supervisor
-    from app.runtime.vehicle import MavsdkVehicle, check_connection_url
-
-    from app.runtime.collector import CollectorWatch, freeze_heap
-    from app.runtime.operator import ControlServer, serve_during, server_keys_for
+    say = sys.stderr if args.json else out
+    with notice_if_slow(lambda: print(_COMPILING, file=say, flush=True), _SLOW_IMPORT_S):
+        from app.flightlog.writer import FlightLogWriter
+        from app.runtime.collector import CollectorWatch, freeze_heap
+        from app.runtime.depth import DepthRecorder, check_depth_source, open_depth_source
+        from app.runtime.operator import ControlServer, serve_during, server_keys_for
+        from app.runtime.supervisor import Supervisor
+        from app.runtime.vehicle import MavsdkVehicle, check_connection_url
 
     cfg = load_mission(args.mission)
     step_in = planner_placement(args.planner_in)
@@ -324,7 +345,7 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         raise UsageError(f"--log {err}") from None
 
     def progress(line: str) -> None:
-        print(line, file=sys.stderr if args.json else out, flush=True)
+        print(line, file=say, flush=True)
 
     sim: SimProcess | None = None
     connect = args.connect
