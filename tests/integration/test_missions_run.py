@@ -81,11 +81,12 @@ def test_obstacle_field_reaches_the_goal_plane_without_collision(tmp_path: Path)
     assert path["streamer_in_thread"] and path["priority"] is None
     assert not path["streamer_realtime"] and not path["link_realtime"]
     # the startup heap (numpy, scipy, MAVSDK, the compiled loops) was frozen before
-    # the flight, and the passes of the run are counted per generation
+    # the flight: a full pass, if one ran, visited only what was made since (over
+    # the whole heap one takes 130 ms and more)
     gc_run = result["collector"]
     assert gc_run["frozen_objects"] > 100_000
     assert len(gc_run["passes"]) == len(gc_run["longest_ms"]) == 3
-    assert gc_run["passes"][0] > 0 and gc_run["total_ms"] > 0.0
+    assert gc_run["passes"][2] == 0 or gc_run["longest_ms"][2] < 50.0
 
 
 def test_a_bad_mission_file_flies_nothing_and_exits_2(tmp_path: Path) -> None:
