@@ -41,7 +41,9 @@ def test_freezing_leaves_a_full_pass_only_what_was_made_after(unfrozen: None) ->
     heap = freeze_heap()
     # the garbage was collected first, not frozen: 2 nodes a cycle
     assert heap.collected >= 2_000
-    assert heap.frozen_objects == gc.get_freeze_count() >= before - heap.collected
+    # every live node was frozen (objects freed by the collection's finalisers and
+    # reference counts are not in its count, so the heap's total is not exact)
+    assert heap.frozen_objects == gc.get_freeze_count() >= 100_000
     assert heap.collect_ms >= 0.0
     # a pass now visits what was made since, not the frozen nodes
     assert len(gc.get_objects()) < 1_000
