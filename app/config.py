@@ -37,6 +37,7 @@ __all__ = [
     "EscapeConfig",
     "ApfConfig",
     "ArrivalConfig",
+    "FlownConfig",
     "PlannerConfig",
     "PlannerKind",
     "AbortPolicy",
@@ -525,6 +526,30 @@ class ArrivalConfig(_Model):
     at_cruise: StrictBool = True
 
 
+class FlownConfig(_Model):
+    """The path the vehicle will fly, checked as well as the plan (:class:`app.planning.loop.FlownPath`).
+
+    A rollout starts where the queue ends, but the vehicle flies the queue a few
+    tenths of a metre off at speed, most where one plan joins the next: each
+    contact the lockstep sweeps traced at 4-6 m/s was the vehicle 0.3-0.6 m off a
+    plan checked clear. With this on, every rollout the frame shows FREE is flown
+    forward through a model of PX4's loop from the vehicle's state, over the queue
+    and the rollout; where that path strays more than ``deviation_m`` from the plan
+    it is checked too, and a COLLISION on it is the rollout's (the escape search
+    starts there). Off: the plan alone is checked, as in the thesis.
+    """
+
+    enabled: StrictBool = True
+    # the path is checked where it strays farther than this from the plan: the
+    # shield's margin beside the body (cover_radius_m less the body's radius)
+    deviation_m: PosFloat = 0.05
+    # from a setpoint sent to the vehicle acting on it (PX4 SITL: about 0.07 s)
+    delay_s: Annotated[float, Strict(), Field(ge=0.0, le=1.0)] = 0.07
+    # how fast the autopilot's acceleration follows its command (PX4 SITL: about
+    # MPC_JERK_MAX, 8 m/s^3)
+    onset_jerk_m_s3: PosFloat = 8.0
+
+
 class PlannerConfig(_Model):
     """Receding-horizon planner settings (thesis chapter 4).
 
@@ -554,6 +579,7 @@ class PlannerConfig(_Model):
     views: ViewsConfig = ViewsConfig()
     route: RouteConfig = RouteConfig()
     arrival: ArrivalConfig = ArrivalConfig()
+    flown: FlownConfig = FlownConfig()
     goal_tolerance_m: PosFloat = 0.3
     stop_speed_m_s: PosFloat = 0.2
     stuck_timeout_s: PosFloat = 8.0

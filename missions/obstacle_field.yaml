@@ -36,7 +36,7 @@
 #                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0, face_from_rest_deg: 0.0,
 #                      near_climb_deg: 0.0, pass_carry_m: 0.0},
 #            point_memory: {enabled: false}, views: {enabled: false}, route: {enabled: false},
-#            arrival: {at_cruise: false}}
+#            arrival: {at_cruise: false}, flown: {enabled: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml
 #   depthpilot run missions/obstacle_field.yaml

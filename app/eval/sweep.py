@@ -84,7 +84,8 @@ def _apf(m: ObstacleFieldMission) -> dict[str, Any]:
 def _thesis(m: ObstacleFieldMission) -> dict[str, Any]:
     # the thesis's escape search (4 directions, one plane, closest first), its
     # collision check of the current frame alone (no memory, no earlier views) and
-    # its GOAL law converging on the goal point, on the mission's other planner settings
+    # its GOAL law converging on the goal point and the plan alone checked (not the
+    # path flown), on the mission's other planner settings
     preset = getattr(EscapeConfig, "thesis", None)
     if preset is None:
         raise UsageError("planner 'thesis' needs EscapeConfig.thesis(), which this version lacks")
@@ -95,6 +96,7 @@ def _thesis(m: ObstacleFieldMission) -> dict[str, Any]:
         "views": {"enabled": False},
         "route": {"enabled": False},
         "arrival": {"at_cruise": False},
+        "flown": {"enabled": False},
     }
 
 

@@ -170,7 +170,7 @@ class ObstacleField(PhasedMission[ObstacleFieldState]):
                 )
             elif isinstance(ev, CollisionPredicted):
                 st = replace(st, predicted_collisions=st.predicted_collisions + 1)
-                cmds.append(Event("collision_check", {"result": "collision", "mode": ev.mode.value, "index": ev.index, "q_W": ev.q_W}))
+                cmds.append(Event("collision_check", {"result": "collision", "mode": ev.mode.value, "index": ev.index, "q_W": ev.q_W, "flown": ev.flown}))
             elif isinstance(ev, PatchDiscarded):
                 st = replace(st, discarded_patches=st.discarded_patches + 1)
                 cmds.append(Event("patch_discarded", {"mode": ev.mode.value, "reason": ev.reason.value}))

@@ -115,7 +115,7 @@ patches (the streamer brakes and holds).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -130,6 +130,7 @@ from app.perception.escape import EscapeDirection, EscapeLayout, EscapeResult, p
 from app.perception.memory import PointMemory, first_intrusion, frame_returns
 from app.planning.kernels import keep_kernel, stoppable_kernel, trail_pick_kernel
 from app.planning.lqr import LawMode, design
+from app.planning.loop import FlownPath
 from app.planning.patches import (
     Rollout,
     RolloutCheck,
@@ -347,6 +348,9 @@ class HybridState:
         Frames planned with in the last ``views.keep_s``, one every ``views.every_s``,
         oldest first (``planner.views``): what they showed FREE counts for samples a
         later frame cannot show. Empty when off.
+    vehicle : VehicleState or None
+        The vehicle's state the last step planned from: where the flown path of its
+        rollouts starts (``planner.flown``).
     """
 
     mode: Mode
@@ -373,7 +377,10 @@ class HybridState:
     route_until_m: float | None = None
     queued: Trajectory | None = None
     views: tuple[View, ...] = ()
+    vehicle: VehicleState | None = None
 
+
+_COLLISION = int(CollisionState.COLLISION)
 
 _STATE_FIELDS = frozenset(f.name for f in fields(HybridState))
 
@@ -433,6 +440,13 @@ class HybridPlanner:
         if self.yawing and shield.facing is not ShieldFacing.HEADING:
             shield = shield.model_copy(update={"facing": ShieldFacing.HEADING})
         self.checker = CollisionChecker(camera, shield)
+        fcfg = cfg.flown
+        self.flown = (
+            FlownPath(drag_per_s=cfg.limits.drag_per_s, delay_s=fcfg.delay_s, onset_jerk_m_s3=fcfg.onset_jerk_m_s3)
+            if fcfg.enabled
+            else None
+        )
+        self._flown_params = None if self.flown is None else self.flown.params(cfg.t_s_s)
         self._escape_layout = EscapeLayout.of(ecfg)
         # the near field of a level camera at the planner's heading, and how far a
         # sample's shield plane lies ahead of the lens (for the climb limit of :meth:`_near_climb`)
@@ -618,6 +632,8 @@ class HybridPlanner:
         p_veh = finite3("vehicle_state.p_W", vehicle_state.p_W)
         v_veh = finite3("vehicle_state.v_W", vehicle_state.v_W)
         events: list[Event] = []
+        if self.flown is not None:
+            state = _evolve(state, vehicle=vehicle_state)
 
         # progress toward the goal, measured on the vehicle (not the plan)
         dist = float(np.linalg.norm(state.goal.p_W - p_veh))
@@ -731,7 +747,7 @@ class HybridPlanner:
                 index = verdicts[hit].index
                 assert index is not None
                 q_c = rollouts[hit].p_W[index]
-                events.append(CollisionPredicted(now, plans[hit][0], index, q_c.copy()))
+                events.append(CollisionPredicted(now, plans[hit][0], index, q_c.copy(), verdicts[hit].flown))
                 turned = self._turned(state, frame, t0, p0, v0, a0, aim)
                 if turned is not None:
                     # flown in GOAL at speed instead of an escape point's search
@@ -1054,8 +1070,105 @@ class HybridPlanner:
     def _check(
         self, state: HybridState, frame: DepthFrame, rollouts: list[Rollout], until_free: bool = False
     ) -> list[RolloutCheck]:
-        """:func:`check_rollouts` of ``rollouts`` in ``frame``, with the state's memory, map and earlier views."""
-        return check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map, state.views, until_free)
+        """:func:`check_rollouts` of ``rollouts`` in ``frame``, with the state's memory, map and earlier views.
+
+        With ``planner.flown``, the first FREE rollout (the one every caller flies)
+        is held to its flown path too (:meth:`_flown_check`): a COLLISION there is the
+        rollout's verdict, and the next FREE one is looked at in the same way.
+        """
+        verdicts = check_rollouts(self.checker, frame, rollouts, state.seen, state.seen_map, state.views, until_free)
+        if self.flown is None or state.vehicle is None:
+            return verdicts
+        i = 0
+        while True:
+            i = next((j for j in range(i, len(verdicts)) if verdicts[j].state is CollisionState.FREE), len(verdicts))
+            if i == len(verdicts):
+                if until_free and len(verdicts) < len(rollouts) and verdicts and verdicts[-1].flown:
+                    # the first FREE one was the last checked: check on past it
+                    verdicts += check_rollouts(
+                        self.checker, frame, rollouts[i:], state.seen, state.seen_map, state.views, until_free
+                    )
+                    continue
+                return verdicts
+            flown = self._flown_check(state, frame, rollouts[i])
+            if flown is None:
+                return verdicts
+            verdicts[i] = flown
+            i += 1
+
+    def _flown_check(self, state: HybridState, frame: DepthFrame, plan: Rollout) -> RolloutCheck | None:
+        """The COLLISION of ``plan``'s flown path, or None when it is clear or near enough the plan.
+
+        The path (:meth:`_flown_at`) is checked only where it strays more than
+        ``flown.deviation_m`` from the plan, with the state's memory, map and views;
+        what it leaves OUT_OF_VIEW is not held against it (the plan was checked
+        there).
+        """
+        at = self._flown_at(state, plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+        if at is None:
+            return None
+        off = at - plan.p_W
+        if float(np.max(np.einsum("ij,ij->i", off, off))) <= self.cfg.flown.deviation_m**2:
+            return None
+        check = check_rollouts(self.checker, frame, [replace(plan, p_W=at)], state.seen, state.seen_map, state.views)[0]
+        if check.state is CollisionState.COLLISION:
+            return replace(check, flown=True)
+        # a path that strays sideways leaves the view, which decides a plan's verdict
+        # but not this one's: a sample beyond that the frame shows in collision does
+        hits = np.flatnonzero(check.states == _COLLISION)
+        if not hits.size:
+            return None
+        return replace(check, state=CollisionState.COLLISION, index=int(hits[0]), flown=True)
+
+    def _flown_at(
+        self,
+        state: HybridState,
+        t_s: NDArray[np.float64],
+        P: NDArray[np.float64],
+        V: NDArray[np.float64],
+        A: NDArray[np.float64],
+    ) -> NDArray[np.float64] | None:
+        """Where the vehicle is predicted to be at the times ``t_s`` of a plan from the queued end.
+
+        The setpoints it will fly are the queue from its state's time (the stop
+        being braked along, or the last patch, up to the plan's start ``t_s[0]``)
+        and then the plan (positions ``P``, velocities ``V``, accelerations ``A``);
+        :class:`~app.planning.loop.FlownPath` flies them from the vehicle's state.
+        Samples already past are where the vehicle is. None without a vehicle
+        state, or when the whole plan is past.
+        """
+        veh = state.vehicle
+        if self.flown is None or veh is None:
+            return None
+        now = float(veh.stamp_s)
+        t0 = float(t_s[0])
+        if float(t_s[-1]) <= now or len(t_s) < 2:
+            return None
+        lead = None
+        for q in (state.stop, state.queued):
+            if q is not None and len(q) and float(q.t_s[0]) <= t0 + 1e-9 and float(q.t_s[-1]) >= t0 - 1e-9:
+                lead = q
+                break
+        j0 = 0
+        if lead is not None:
+            back = now - self.flown.delay_s - self.cfg.t_s_s
+            sel = np.flatnonzero((lead.t_s >= back) & (lead.t_s < t0 - 0.5 * self.cfg.t_s_s))
+            if sel.size:
+                t_s = np.concatenate([lead.t_s[sel], t_s])
+                P = np.concatenate([lead.p_W[sel], P])
+                V = np.concatenate([lead.v_W[sel], V])
+                A = np.concatenate([lead.a_W[sel], A])
+                j0 = int(sel.size)
+        k, path = self.flown.predict(now, veh.p_W, veh.v_W, veh.R_WB, t_s, P, V, A, self._flown_params)
+        n = len(t_s) - j0
+        at = np.empty((n, 3))
+        first = j0 - k
+        if first >= 0:
+            at[:] = path[first : first + n]
+        else:
+            at[:-first] = path[0]
+            at[-first:] = path[: n + first]
+        return at
 
     def _ends_queue(self, traj: Trajectory, queue_end: TrajectorySample | None) -> bool:
         """Whether ``queue_end`` is ``traj``'s last sample (nothing was queued after it)."""

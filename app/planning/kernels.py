@@ -49,6 +49,7 @@ __all__ = [
     "seen_add_kernel",
     "route_search_kernel",
     "grow_cells_kernel",
+    "flown_kernel",
 ]
 
 _vec = float64[::1]
@@ -975,4 +976,62 @@ def grow_cells_kernel(ii, jj, ny, nx, cell, radius):  # type: ignore[no-untyped-
             a, b = i0 + di_[t], j0 + dj_[t]
             if 0 <= a < ny and 0 <= b < nx:
                 out[a, b] = True
+    return out
+
+
+@numba.njit(_mat(_in_vec, _in_mat, _in_mat, _in_mat, _in_vec), cache=True, nogil=True)
+def flown_kernel(x0, SP, SV, SA, prm):  # type: ignore[no-untyped-def]
+    """Positions (M, 3) of the vehicle flying the setpoints (M, 3) ``SP``, ``SV``, ``SA``.
+
+    Row k is the position at step k, before setpoint k acts; the start is ``x0`` (9,):
+    position, velocity and the thrust's acceleration. ``prm``: (T, k_p xy, k_v xy,
+    k_d xy, k_p z, k_v z, drag, onset jerk, horizontal acceleration limit, attitude
+    lag). The loop is the one documented in :class:`app.planning.loop.FlownPath`.
+    """
+    dt, kp_xy, kv_xy, kd_xy, kp_z, kv_z, drag, jerk, a_lim, tau = (
+        prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7], prm[8], prm[9]
+    )
+    m = SP.shape[0]
+    out = np.empty((m, 3))
+    px, py, pz = x0[0], x0[1], x0[2]
+    vx, vy, vz = x0[3], x0[4], x0[5]
+    ax, ay, az = x0[6], x0[7], x0[8]  # the thrust's acceleration
+    cx, cy = ax, ay  # the slewed horizontal command
+    lag = min(1.0, dt / tau)
+    step = jerk * dt
+    for k in range(m):
+        out[k, 0] = px
+        out[k, 1] = py
+        out[k, 2] = pz
+        # position P, velocity PD (D on the measured acceleration), the loop model's
+        # feed-forward of the plan's acceleration and of the drag
+        ff = 1.0 + kd_xy + tau * drag
+        mx = ax - drag * vx
+        my = ay - drag * vy
+        qx = ff * SA[k, 0] + drag * SV[k, 0] + kv_xy * (SV[k, 0] + kp_xy * (SP[k, 0] - px) - vx) - kd_xy * mx
+        qy = ff * SA[k, 1] + drag * SV[k, 1] + kv_xy * (SV[k, 1] + kp_xy * (SP[k, 1] - py) - vy) - kd_xy * my
+        qz = (1.0 + tau * drag) * SA[k, 2] + drag * SV[k, 2] + kv_z * (SV[k, 2] + kp_z * (SP[k, 2] - pz) - vz)
+        # the horizontal command slews at the onset jerk and tilts no further than the limit
+        dx = qx - cx
+        dy = qy - cy
+        dn = math.sqrt(dx * dx + dy * dy)
+        if dn > step:
+            dx *= step / dn
+            dy *= step / dn
+        cx += dx
+        cy += dy
+        h = math.sqrt(cx * cx + cy * cy)
+        if h > a_lim:
+            cx *= a_lim / h
+            cy *= a_lim / h
+        # the attitude follows with a first-order lag; the drag opposes the velocity
+        ax += (cx - ax) * lag
+        ay += (cy - ay) * lag
+        az += (qz - az) * lag
+        vx += (ax - drag * vx) * dt
+        vy += (ay - drag * vy) * dt
+        vz += (az - drag * vz) * dt
+        px += vx * dt
+        py += vy * dt
+        pz += vz * dt
     return out

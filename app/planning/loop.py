@@ -23,9 +23,11 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.signal import cont2discrete, lfilter
 
+from app.frames import G_M_S2
+from app.planning.kernels import flown_kernel
 from app.planning.trajectory import Trajectory
 
-__all__ = ["Px4PositionGains", "LoopModel", "identify_loop", "feedforward"]
+__all__ = ["Px4PositionGains", "LoopModel", "FlownPath", "identify_loop", "feedforward"]
 
 @dataclass(frozen=True)
 class Px4PositionGains:
@@ -228,3 +230,109 @@ def feedforward(traj: Trajectory, model: LoopModel, jerk_max_m_s3: float | None 
     kd = np.array([g.xy_vel_d, g.xy_vel_d, g.z_vel_d])
     a_sp = (1.0 + kd + tau * drag) * a + drag * traj.v_W + tau * jerk
     return replace(traj, a_W=a_sp)
+
+
+@dataclass(frozen=True)
+class FlownPath:
+    """Where the vehicle will be, flying queued setpoints from the state it is in now.
+
+    A plan is checked where it runs; the vehicle flies it a few tenths of a metre
+    off at speed, most where one plan joins the next while the vehicle still turns
+    or lags the last one (each contact with an obstacle the lockstep sweeps traced
+    at 4-6 m/s was the vehicle 0.3-0.6 m off a plan checked clear). This model
+    rolls PX4's cascade forward from the vehicle's state over the setpoints it will
+    be sent, the mission's feed-forward included (:func:`feedforward`, whose jerk
+    term it leaves out), per step ``T``:
+
+    * ``v_c = v_sp + K_p (p_sp - p)``,
+      ``a_c = (1 + K_d + tau D) a_sp + D v_sp + K_v (v_c - v) - K_d a_m``, with
+      ``a_m`` the measured acceleration (PX4's derivative acts on the measurement;
+      vertically ``K_d`` = 0);
+    * the horizontal command slews at ``onset_jerk_m_s3`` (PX4 SITL's measured
+      acceleration onset, see :mod:`app.sim.dynamics`) and tilts no further than
+      ``tilt_max_deg`` (MPC_TILTMAX_AIR);
+    * the thrust's acceleration follows with the lag ``attitude_tau_s``; the
+      vehicle accelerates by it less the drag ``D v``;
+    * each setpoint acts ``delay_s`` after it is sent (the link and the estimator).
+
+    The thrust's acceleration at the start is the attitude's: ``g`` times the
+    horizontal part of the body's z axis over its vertical part (level thrust
+    holding the altitude). The velocity integrators are taken as settled (the
+    feed-forward of the drag leaves them little to hold). A model, not PX4: what it
+    is for is the path's shape after a join, in the tenths of a metre the shield's
+    margins do not cover.
+    """
+
+    gains: Px4PositionGains = Px4PositionGains()
+    drag_per_s: float = 1.0
+    attitude_tau_s: float = 0.1
+    delay_s: float = 0.07
+    onset_jerk_m_s3: float = 8.0
+    tilt_max_deg: float = 45.0
+
+    def __post_init__(self) -> None:
+        for name in ("drag_per_s", "delay_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"FlownPath.{name} must be finite and >= 0, got {v!r}")
+        for name in ("attitude_tau_s", "onset_jerk_m_s3"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"FlownPath.{name} must be finite and > 0, got {v!r}")
+        if not 0.0 < self.tilt_max_deg < 90.0:
+            raise ValueError(f"FlownPath.tilt_max_deg must be in (0, 90), got {self.tilt_max_deg!r}")
+
+    def params(self, t_s_s: float) -> NDArray[np.float64]:
+        """The kernel's parameter vector at the setpoint period ``t_s_s``."""
+        g = self.gains
+        a_lim = G_M_S2 * math.tan(math.radians(self.tilt_max_deg))
+        return np.array(
+            [t_s_s, g.xy_p, g.xy_vel_p, g.xy_vel_d, g.z_p, g.z_vel_p, self.drag_per_s, self.onset_jerk_m_s3, a_lim, self.attitude_tau_s]
+        )
+
+    def predict(
+        self,
+        stamp_s: float,
+        p_W: NDArray[np.float64],
+        v_W: NDArray[np.float64],
+        R_WB: NDArray[np.float64],
+        t_s: NDArray[np.float64],
+        P: NDArray[np.float64],
+        V: NDArray[np.float64],
+        A: NDArray[np.float64],
+        params: NDArray[np.float64] | None = None,
+    ) -> tuple[int, NDArray[np.float64]]:
+        """(k, positions): the vehicle's positions at the setpoint times ``t_s[k:]``.
+
+        ``t_s`` (M,): the times the setpoints ``P``, ``V``, ``A`` (M, 3) are sent at,
+        a fixed period apart, the planned (not yet compensated) trajectory. k is the
+        first at or after ``stamp_s``, the vehicle's state's time (p_W, v_W, R_WB);
+        the state is carried to ``t_s[k]`` at its velocity. The setpoint that acts
+        in each step is the one sent ``delay_s`` earlier, the first one for steps
+        before it. ``params``: :meth:`params` at the period, if already made.
+
+        Raises
+        ------
+        ValueError
+            Fewer than two setpoints, or none after ``stamp_s``.
+        """
+        n = len(t_s)
+        if n < 2:
+            raise ValueError("FlownPath.predict needs at least two setpoints")
+        dt = float(t_s[1] - t_s[0])
+        k = int(np.searchsorted(t_s, stamp_s - 1e-9))
+        if k >= n:
+            raise ValueError(f"FlownPath.predict: no setpoint at or after t = {stamp_s:.3f} s (last {float(t_s[-1]):.3f} s)")
+        prm = self.params(dt) if params is None else params
+        bz = R_WB[:, 2]
+        up = max(float(bz[2]), 0.1)
+        x0 = np.empty(9)
+        x0[0:3] = p_W + v_W * (float(t_s[k]) - stamp_s)
+        x0[3:6] = v_W
+        x0[6] = G_M_S2 * float(bz[0]) / up
+        x0[7] = G_M_S2 * float(bz[1]) / up
+        x0[8] = self.drag_per_s * float(v_W[2])
+        lag = int(round(self.delay_s / dt))
+        idx = np.arange(k - lag, n - lag)
+        np.maximum(idx, 0, out=idx)
+        return k, flown_kernel(x0, P[idx], V[idx], A[idx], prm)

@@ -276,6 +276,9 @@ class RolloutCheck:
         memory), not with the current image.
     recalled : int
         Samples checked OUT_OF_VIEW in the frame that an earlier view showed FREE.
+    flown : bool
+        The COLLISION is on the path the vehicle is predicted to fly, off the
+        rollout (``planner.flown``); ``index`` is the rollout's sample at that time.
     """
 
     state: CollisionState
@@ -284,6 +287,7 @@ class RolloutCheck:
     blind: int
     remembered: bool = False
     recalled: int = 0
+    flown: bool = False
 
 
 def check_rollout(
@@ -420,6 +424,7 @@ def check_rollouts(
             blind=blind,
             remembered=bool(remembered),
             recalled=recalled_m,
+            flown=False,
         )
         out.append(check)
         start += n

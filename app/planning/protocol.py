@@ -166,11 +166,15 @@ class CollisionPredicted(Event):
         Sample index in the rollout (0 is the queued end state).
     q_W : (3,) ndarray
         The colliding rollout position, metres.
+    flown : bool
+        The rollout itself is clear: the path the vehicle is predicted to fly
+        along it hits (``planner.flown``).
     """
 
     mode: Mode
     index: int
     q_W: NDArray[np.float64]
+    flown: bool = False
 
 
 @dataclass(frozen=True, eq=False)

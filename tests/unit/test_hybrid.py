@@ -13,6 +13,7 @@ from app.config import (
     ViewsConfig,
     CameraConfig,
     EscapeConfig,
+    FlownConfig,
     LimitsConfig,
     PlannerConfig,
     PointMemoryConfig,
@@ -1066,3 +1067,55 @@ def test_blocked_at_rest_by_rollouts_that_only_leave_the_view_it_faces_the_way_o
     st = replace(pl2.initial_state(_vs(0.0, p), GOAL), trail_W=ahead, last_ok_s=-wait)
     _, _, events = pl2.step(st, _vs(0.0, p, (0.1, 0.0, 0.0)), _render(p, wall_x=1.9), None)
     assert any(isinstance(e, BackedOut) for e in events) and not any(isinstance(e, FaceTurn) for e in events)
+
+
+# ------------------------------------------------------------------ the flown path
+
+
+def test_a_plan_clear_of_a_box_is_a_collision_when_the_vehicle_would_fly_into_it() -> None:
+    # the queued end and the rollout run along y = 0, 0.85 m clear of a box at
+    # y >= 0.9; the vehicle, behind the queued end, still moves sideways at 2 m/s
+    box = [((2.75, 1.2, 1.5), (1.5, 0.6, 3.0))]
+    frame = _render((0, 0, 1.5), box)
+    qe = _qe(1.2, (0.4, 0.0, 1.5), (2.0, 0.0, 0.0))
+    off = _vs(1.0, (0.0, 0.0, 1.5), (2.0, 2.0, 0.0))
+    on = _vs(1.0, (0.0, 0.0, 1.5), (2.0, 0.0, 0.0))
+    pl = _planner()
+    assert pl.flown is not None
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st1, patch, events = pl.step(st, off, frame, qe)
+    hit = [e for e in events if isinstance(e, CollisionPredicted)]
+    assert hit and hit[0].mode is Mode.GOAL and st1.mode is Mode.ESCAPE
+    rollout = pl.engine.rollout(LawMode.GOAL, 1.2, qe.p_W, qe.v_W, GOAL.p_W, a0_W=np.zeros(3))
+    plan_only = check_rollout(pl.checker, frame, rollout)
+    assert plan_only.state is CollisionState.FREE and not plan_only.flown
+    verdict = pl._check(st1, frame, [rollout])[0]
+    assert verdict.state is CollisionState.COLLISION and verdict.flown and verdict.index is not None
+    # the vehicle flying along the plan: the same rollout is flown
+    st2, patch, events = pl.step(st, on, frame, qe)
+    assert patch is not None and st2.mode is Mode.GOAL and events == ()
+    # and with the flown path off, the plan alone decides, as in the thesis
+    off_pl = _planner(CFG.model_copy(update={"flown": FlownConfig(enabled=False)}))
+    assert off_pl.flown is None
+    st3, patch, events = off_pl.step(off_pl.initial_state(_vs(0.0), GOAL), off, frame, qe)
+    assert patch is not None and st3.mode is Mode.GOAL and events == () and st3.vehicle is None
+
+
+def test_the_flown_path_starts_from_the_vehicle_and_flies_the_queue_before_the_rollout() -> None:
+    pl = _planner()
+    st = pl.initial_state(_vs(0.0), GOAL)
+    st1, patch, _ = pl.step(st, _vs(1.0, (0.0, 0.0, 1.5), (1.0, 0.0, 0.0)), _render((0, 0, 1.5)), _qe(1.0, (0.0, 0.0, 1.5), (1.0, 0.0, 0.0)))
+    assert patch is not None and st1.queued is not None
+    # the next rollout starts at the queued end; the vehicle is 0.3 m to its side at
+    # the queue's start: the flown path is off the plan there and comes back toward it
+    end = patch.end()
+    now = float(patch.t_s[0])
+    veh = _vs(now, patch.p_W[0] + (0.0, 0.3, 0.0), patch.v_W[0])
+    st2 = replace(st1, vehicle=veh)
+    rollout = pl.engine.rollout(LawMode.GOAL, end.t_s, end.p_W, end.v_W, GOAL.p_W, a0_W=end.a_W)
+    at = pl._flown_at(st2, rollout.t_s, rollout.p_W, rollout.v_W, rollout.a_W)
+    assert at is not None and at.shape == rollout.p_W.shape
+    side = at[:, 1] - rollout.p_W[:, 1]
+    assert 0.0 < side[-1] < side[0] < 0.3  # closing in on the plan over the queue and the rollout
+    # a plan wholly past is not predicted
+    assert pl._flown_at(replace(st1, vehicle=_vs(end.t_s + 10.0)), rollout.t_s, rollout.p_W, rollout.v_W, rollout.a_W) is None
