@@ -115,7 +115,7 @@ patches (the streamer brakes and holds).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -1100,25 +1100,26 @@ class HybridPlanner:
         """The COLLISION of ``plan``'s flown path, or None when it is clear or near enough the plan.
 
         The path (:meth:`_flown_at`) is checked only where it strays more than
-        ``flown.deviation_m`` from the plan, with the state's memory, map and views;
-        what it leaves OUT_OF_VIEW is not held against it (the plan was checked
-        there).
+        ``flown.deviation_m`` from the plan, with the state's memory, map and views.
+        Where it leaves the view is not held against it (the plan was checked
+        there), but a sample beyond that which the frame shows in collision is.
         """
-        at = self._flown_at(state, plan.t_s, plan.p_W, plan.v_W, plan.a_W)
-        if at is None:
+        flown = self._flown_at(state, plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+        if flown is None or flown[1] <= self.cfg.flown.deviation_m:
             return None
-        off = at - plan.p_W
-        if float(np.max(np.einsum("ij,ij->i", off, off))) <= self.cfg.flown.deviation_m**2:
-            return None
-        check = check_rollouts(self.checker, frame, [replace(plan, p_W=at)], state.seen, state.seen_map, state.views)[0]
+        path = Rollout(plan.mode, plan.t_s, flown[0], plan.v_W, plan.a_W, plan.reference_W)
+        check = check_rollouts(self.checker, frame, [path], state.seen, state.seen_map, state.views)[0]
         if check.state is CollisionState.COLLISION:
-            return replace(check, flown=True)
-        # a path that strays sideways leaves the view, which decides a plan's verdict
-        # but not this one's: a sample beyond that the frame shows in collision does
-        hits = np.flatnonzero(check.states == _COLLISION)
-        if not hits.size:
-            return None
-        return replace(check, state=CollisionState.COLLISION, index=int(hits[0]), flown=True)
+            index = check.index
+        else:
+            hits = np.flatnonzero(check.states == _COLLISION)
+            if not hits.size:
+                return None
+            index = int(hits[0])
+        out = object.__new__(RolloutCheck)
+        out.__dict__.update(check.__dict__)
+        out.__dict__.update(state=CollisionState.COLLISION, index=index, flown=True)
+        return out
 
     def _flown_at(
         self,
@@ -1127,13 +1128,13 @@ class HybridPlanner:
         P: NDArray[np.float64],
         V: NDArray[np.float64],
         A: NDArray[np.float64],
-    ) -> NDArray[np.float64] | None:
-        """Where the vehicle is predicted to be at the times ``t_s`` of a plan from the queued end.
+    ) -> tuple[NDArray[np.float64], float] | None:
+        """(positions, largest distance to the plan): the vehicle predicted at a plan from the queued end.
 
         The setpoints it will fly are the queue from its state's time (the stop
         being braked along, or the last patch, up to the plan's start ``t_s[0]``)
         and then the plan (positions ``P``, velocities ``V``, accelerations ``A``);
-        :class:`~app.planning.loop.FlownPath` flies them from the vehicle's state.
+        :meth:`app.planning.loop.FlownPath.fly` flies them from the vehicle's state.
         Samples already past are where the vehicle is. None without a vehicle
         state, or when the whole plan is past.
         """
@@ -1141,34 +1142,20 @@ class HybridPlanner:
         if self.flown is None or veh is None:
             return None
         now = float(veh.stamp_s)
-        t0 = float(t_s[0])
-        if float(t_s[-1]) <= now or len(t_s) < 2:
+        if len(t_s) < 2 or float(t_s[-1]) <= now:
             return None
+        t0 = float(t_s[0])
         lead = None
         for q in (state.stop, state.queued):
             if q is not None and len(q) and float(q.t_s[0]) <= t0 + 1e-9 and float(q.t_s[-1]) >= t0 - 1e-9:
-                lead = q
+                # its samples from a delay before now up to the plan's start
+                half = 0.5 * self.cfg.t_s_s
+                lo = int(np.searchsorted(q.t_s, now - self.flown.delay_s - self.cfg.t_s_s - 1e-9))
+                hi = int(np.searchsorted(q.t_s, t0 - half))
+                if lo < hi:
+                    lead = (q.p_W[lo:hi], q.v_W[lo:hi], q.a_W[lo:hi])
                 break
-        j0 = 0
-        if lead is not None:
-            back = now - self.flown.delay_s - self.cfg.t_s_s
-            sel = np.flatnonzero((lead.t_s >= back) & (lead.t_s < t0 - 0.5 * self.cfg.t_s_s))
-            if sel.size:
-                t_s = np.concatenate([lead.t_s[sel], t_s])
-                P = np.concatenate([lead.p_W[sel], P])
-                V = np.concatenate([lead.v_W[sel], V])
-                A = np.concatenate([lead.a_W[sel], A])
-                j0 = int(sel.size)
-        k, path = self.flown.predict(now, veh.p_W, veh.v_W, veh.R_WB, t_s, P, V, A, self._flown_params)
-        n = len(t_s) - j0
-        at = np.empty((n, 3))
-        first = j0 - k
-        if first >= 0:
-            at[:] = path[first : first + n]
-        else:
-            at[:-first] = path[0]
-            at[-first:] = path[: n + first]
-        return at
+        return self.flown.fly(now, veh.p_W, veh.v_W, veh.R_WB, t_s, P, V, A, lead, self._flown_params)
 
     def _ends_queue(self, traj: Trajectory, queue_end: TrajectorySample | None) -> bool:
         """Whether ``queue_end`` is ``traj``'s last sample (nothing was queued after it)."""

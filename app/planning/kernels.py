@@ -979,38 +979,70 @@ def grow_cells_kernel(ii, jj, ny, nx, cell, radius):  # type: ignore[no-untyped-
     return out
 
 
-@numba.njit(_mat(_in_vec, _in_mat, _in_mat, _in_mat, _in_vec), cache=True, nogil=True)
-def flown_kernel(x0, SP, SV, SA, prm):  # type: ignore[no-untyped-def]
-    """Positions (M, 3) of the vehicle flying the setpoints (M, 3) ``SP``, ``SV``, ``SA``.
+@numba.njit(
+    types.Tuple((_mat, float64))(
+        _in_vec, _in_vec, _in_mat, _in_mat, _in_mat, _in_mat, _in_mat, _in_mat, _in_mat, int64, float64, int64, _in_vec
+    ),
+    cache=True,
+    nogil=True,
+)
+def flown_kernel(p0, v0, R, LP, LV, LA, P, V, A, k, carry, lag, prm):  # type: ignore[no-untyped-def]
+    """(positions (n, 3), largest squared distance to ``P``): the vehicle flying a queue and a plan.
 
-    Row k is the position at step k, before setpoint k acts; the start is ``x0`` (9,):
-    position, velocity and the thrust's acceleration. ``prm``: (T, k_p xy, k_v xy,
-    k_d xy, k_p z, k_v z, drag, onset jerk, horizontal acceleration limit, attitude
-    lag). The loop is the one documented in :class:`app.planning.loop.FlownPath`.
+    The setpoints are the lead ``LP``, ``LV``, ``LA`` (m, 3) and then the plan ``P``,
+    ``V``, ``A`` (n, 3), a period apart. The vehicle (position ``p0``, velocity
+    ``v0``, attitude ``R``) is at setpoint ``k`` of that sequence after being
+    carried ``carry`` seconds at its velocity; in each step the setpoint ``lag``
+    before acts (the first one before the sequence starts). Row i of the result
+    is the position at plan sample i (the start's for samples before ``k``).
+    ``prm``: (T, k_p xy, k_v xy, k_d xy, k_p z, k_v z, drag, onset jerk,
+    horizontal acceleration limit, attitude lag, gravity). The loop is the one
+    documented in :class:`app.planning.loop.FlownPath`.
     """
-    dt, kp_xy, kv_xy, kd_xy, kp_z, kv_z, drag, jerk, a_lim, tau = (
-        prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7], prm[8], prm[9]
+    dt, kp_xy, kv_xy, kd_xy, kp_z, kv_z, drag, jerk, a_lim, tau, g = (
+        prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7], prm[8], prm[9], prm[10]
     )
-    m = SP.shape[0]
-    out = np.empty((m, 3))
-    px, py, pz = x0[0], x0[1], x0[2]
-    vx, vy, vz = x0[3], x0[4], x0[5]
-    ax, ay, az = x0[6], x0[7], x0[8]  # the thrust's acceleration
+    m = LP.shape[0]
+    n = P.shape[0]
+    out = np.empty((n, 3))
+    px, py, pz = p0[0] + v0[0] * carry, p0[1] + v0[1] * carry, p0[2] + v0[2] * carry
+    vx, vy, vz = v0[0], v0[1], v0[2]
+    up = max(R[2, 2], 0.1)
+    ax, ay, az = g * R[0, 2] / up, g * R[1, 2] / up, drag * vz  # the thrust's acceleration
     cx, cy = ax, ay  # the slewed horizontal command
-    lag = min(1.0, dt / tau)
+    lag_f = min(1.0, dt / tau)
     step = jerk * dt
-    for k in range(m):
-        out[k, 0] = px
-        out[k, 1] = py
-        out[k, 2] = pz
+    ff = 1.0 + kd_xy + tau * drag
+    ffz = 1.0 + tau * drag
+    dev = 0.0
+    for c in range(min(k, m + n)):  # plan samples already past: where the vehicle is
+        if c >= m:
+            out[c - m, 0] = px
+            out[c - m, 1] = py
+            out[c - m, 2] = pz
+    for c in range(k, m + n):
+        if c >= m:
+            i = c - m
+            out[i, 0] = px
+            out[i, 1] = py
+            out[i, 2] = pz
+        j = max(c - lag, 0)
+        if j < m:
+            spx, spy, spz = LP[j, 0], LP[j, 1], LP[j, 2]
+            svx, svy, svz = LV[j, 0], LV[j, 1], LV[j, 2]
+            sax, say, saz = LA[j, 0], LA[j, 1], LA[j, 2]
+        else:
+            j -= m
+            spx, spy, spz = P[j, 0], P[j, 1], P[j, 2]
+            svx, svy, svz = V[j, 0], V[j, 1], V[j, 2]
+            sax, say, saz = A[j, 0], A[j, 1], A[j, 2]
         # position P, velocity PD (D on the measured acceleration), the loop model's
         # feed-forward of the plan's acceleration and of the drag
-        ff = 1.0 + kd_xy + tau * drag
         mx = ax - drag * vx
         my = ay - drag * vy
-        qx = ff * SA[k, 0] + drag * SV[k, 0] + kv_xy * (SV[k, 0] + kp_xy * (SP[k, 0] - px) - vx) - kd_xy * mx
-        qy = ff * SA[k, 1] + drag * SV[k, 1] + kv_xy * (SV[k, 1] + kp_xy * (SP[k, 1] - py) - vy) - kd_xy * my
-        qz = (1.0 + tau * drag) * SA[k, 2] + drag * SV[k, 2] + kv_z * (SV[k, 2] + kp_z * (SP[k, 2] - pz) - vz)
+        qx = ff * sax + drag * svx + kv_xy * (svx + kp_xy * (spx - px) - vx) - kd_xy * mx
+        qy = ff * say + drag * svy + kv_xy * (svy + kp_xy * (spy - py) - vy) - kd_xy * my
+        qz = ffz * saz + drag * svz + kv_z * (svz + kp_z * (spz - pz) - vz)
         # the horizontal command slews at the onset jerk and tilts no further than the limit
         dx = qx - cx
         dy = qy - cy
@@ -1025,13 +1057,16 @@ def flown_kernel(x0, SP, SV, SA, prm):  # type: ignore[no-untyped-def]
             cx *= a_lim / h
             cy *= a_lim / h
         # the attitude follows with a first-order lag; the drag opposes the velocity
-        ax += (cx - ax) * lag
-        ay += (cy - ay) * lag
-        az += (qz - az) * lag
+        ax += (cx - ax) * lag_f
+        ay += (cy - ay) * lag_f
+        az += (qz - az) * lag_f
         vx += (ax - drag * vx) * dt
         vy += (ay - drag * vy) * dt
         vz += (az - drag * vz) * dt
         px += vx * dt
         py += vy * dt
         pz += vz * dt
-    return out
+    for i in range(n):
+        ex, ey, ez = out[i, 0] - P[i, 0], out[i, 1] - P[i, 1], out[i, 2] - P[i, 2]
+        dev = max(dev, ex * ex + ey * ey + ez * ez)
+    return out, dev

@@ -287,8 +287,66 @@ class FlownPath:
         g = self.gains
         a_lim = G_M_S2 * math.tan(math.radians(self.tilt_max_deg))
         return np.array(
-            [t_s_s, g.xy_p, g.xy_vel_p, g.xy_vel_d, g.z_p, g.z_vel_p, self.drag_per_s, self.onset_jerk_m_s3, a_lim, self.attitude_tau_s]
+            [
+                t_s_s,
+                g.xy_p,
+                g.xy_vel_p,
+                g.xy_vel_d,
+                g.z_p,
+                g.z_vel_p,
+                self.drag_per_s,
+                self.onset_jerk_m_s3,
+                a_lim,
+                self.attitude_tau_s,
+                G_M_S2,
+            ]
         )
+
+    def fly(
+        self,
+        stamp_s: float,
+        p_W: NDArray[np.float64],
+        v_W: NDArray[np.float64],
+        R_WB: NDArray[np.float64],
+        t_s: NDArray[np.float64],
+        P: NDArray[np.float64],
+        V: NDArray[np.float64],
+        A: NDArray[np.float64],
+        lead: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]] | None = None,
+        params: NDArray[np.float64] | None = None,
+    ) -> tuple[NDArray[np.float64], float]:
+        """(positions, largest distance to the plan): the vehicle at each of a plan's samples.
+
+        The plan: positions ``P``, velocities ``V``, accelerations ``A`` (n, 3) at the
+        times ``t_s`` (n,), a fixed period apart, as planned (the model adds the
+        feed-forward). ``lead``: the (m, 3) setpoints queued before it, the last a
+        period before ``t_s[0]``. The vehicle's state (``p_W``, ``v_W``, ``R_WB``) at
+        ``stamp_s`` is carried at its velocity to the first setpoint at or after it,
+        and flown from there; plan samples already past are where it is. The
+        setpoint that acts in each step is the one sent ``delay_s`` earlier, the
+        first one for steps before it. ``params``: :meth:`params` at the period, if
+        already made.
+
+        Raises
+        ------
+        ValueError
+            Fewer than two plan samples, or no setpoint at or after ``stamp_s``.
+        """
+        n = len(t_s)
+        if n < 2:
+            raise ValueError("FlownPath: a plan needs at least two samples")
+        dt = float(t_s[1] - t_s[0])
+        LP, LV, LA = (_NO_SETPOINTS,) * 3 if lead is None else lead
+        m = len(LP)
+        t_first = float(t_s[0]) - m * dt
+        k = max(0, math.ceil((stamp_s - t_first) / dt - 1e-6))
+        if k >= m + n:
+            raise ValueError(f"FlownPath: no setpoint at or after t = {stamp_s:.3f} s (last {float(t_s[-1]):.3f} s)")
+        carry = t_first + k * dt - stamp_s
+        prm = self.params(dt) if params is None else params
+        lag = int(round(self.delay_s / dt))
+        out, dev2 = flown_kernel(p_W, v_W, R_WB, LP, LV, LA, P, V, A, k, carry, lag, prm)
+        return out, math.sqrt(dev2)
 
     def predict(
         self,
@@ -300,39 +358,12 @@ class FlownPath:
         P: NDArray[np.float64],
         V: NDArray[np.float64],
         A: NDArray[np.float64],
-        params: NDArray[np.float64] | None = None,
     ) -> tuple[int, NDArray[np.float64]]:
-        """(k, positions): the vehicle's positions at the setpoint times ``t_s[k:]``.
+        """(k, positions): :meth:`fly` without a lead, from the first sample k at or after ``stamp_s`` on."""
+        out, _ = self.fly(stamp_s, p_W, v_W, R_WB, t_s, P, V, A)
+        k = max(0, math.ceil((stamp_s - float(t_s[0])) / float(t_s[1] - t_s[0]) - 1e-6))
+        return k, out[k:]
 
-        ``t_s`` (M,): the times the setpoints ``P``, ``V``, ``A`` (M, 3) are sent at,
-        a fixed period apart, the planned (not yet compensated) trajectory. k is the
-        first at or after ``stamp_s``, the vehicle's state's time (p_W, v_W, R_WB);
-        the state is carried to ``t_s[k]`` at its velocity. The setpoint that acts
-        in each step is the one sent ``delay_s`` earlier, the first one for steps
-        before it. ``params``: :meth:`params` at the period, if already made.
 
-        Raises
-        ------
-        ValueError
-            Fewer than two setpoints, or none after ``stamp_s``.
-        """
-        n = len(t_s)
-        if n < 2:
-            raise ValueError("FlownPath.predict needs at least two setpoints")
-        dt = float(t_s[1] - t_s[0])
-        k = int(np.searchsorted(t_s, stamp_s - 1e-9))
-        if k >= n:
-            raise ValueError(f"FlownPath.predict: no setpoint at or after t = {stamp_s:.3f} s (last {float(t_s[-1]):.3f} s)")
-        prm = self.params(dt) if params is None else params
-        bz = R_WB[:, 2]
-        up = max(float(bz[2]), 0.1)
-        x0 = np.empty(9)
-        x0[0:3] = p_W + v_W * (float(t_s[k]) - stamp_s)
-        x0[3:6] = v_W
-        x0[6] = G_M_S2 * float(bz[0]) / up
-        x0[7] = G_M_S2 * float(bz[1]) / up
-        x0[8] = self.drag_per_s * float(v_W[2])
-        lag = int(round(self.delay_s / dt))
-        idx = np.arange(k - lag, n - lag)
-        np.maximum(idx, 0, out=idx)
-        return k, flown_kernel(x0, P[idx], V[idx], A[idx], prm)
+_NO_SETPOINTS = np.zeros((0, 3))
+_NO_SETPOINTS.flags.writeable = False

@@ -1113,8 +1113,11 @@ def test_the_flown_path_starts_from_the_vehicle_and_flies_the_queue_before_the_r
     veh = _vs(now, patch.p_W[0] + (0.0, 0.3, 0.0), patch.v_W[0])
     st2 = replace(st1, vehicle=veh)
     rollout = pl.engine.rollout(LawMode.GOAL, end.t_s, end.p_W, end.v_W, GOAL.p_W, a0_W=end.a_W)
-    at = pl._flown_at(st2, rollout.t_s, rollout.p_W, rollout.v_W, rollout.a_W)
-    assert at is not None and at.shape == rollout.p_W.shape
+    flown = pl._flown_at(st2, rollout.t_s, rollout.p_W, rollout.v_W, rollout.a_W)
+    assert flown is not None
+    at, farthest = flown
+    assert at.shape == rollout.p_W.shape
+    assert farthest == pytest.approx(float(np.max(np.linalg.norm(at - rollout.p_W, axis=1))))
     side = at[:, 1] - rollout.p_W[:, 1]
     assert 0.0 < side[-1] < side[0] < 0.3  # closing in on the plan over the queue and the rollout
     # a plan wholly past is not predicted
