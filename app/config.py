@@ -532,14 +532,17 @@ class FlownConfig(_Model):
     A rollout starts where the queue ends, but the vehicle flies the queue a few
     tenths of a metre off at speed, most where one plan joins the next: each
     contact the lockstep sweeps traced at 4-6 m/s was the vehicle 0.3-0.6 m off a
-    plan checked clear. With this on, every rollout the frame shows FREE is flown
-    forward through a model of PX4's loop from the vehicle's state, over the queue
-    and the rollout; where that path strays more than ``deviation_m`` from the plan
-    it is checked too, and a COLLISION on it is the rollout's (the escape search
-    starts there). Off: the plan alone is checked, as in the thesis.
+    plan checked clear. With this on, the first rollout a check finds FREE is
+    flown forward through a model of PX4's loop from the vehicle's state, over the
+    queue and the rollout; where that path strays more than ``deviation_m`` from
+    the plan it is checked too, and a COLLISION on it is the rollout's (the escape
+    search starts there). Off (the default, and the thesis): the plan alone is
+    checked. Measured in lockstep sweeps it cleared one of three contacts at
+    4-6 m/s and cost time at speed (docs/results.md, "The path flown, checked"),
+    so it is not the default.
     """
 
-    enabled: StrictBool = True
+    enabled: StrictBool = False
     # the path is checked where it strays farther than this from the plan: the
     # shield's margin beside the body (cover_radius_m less the body's radius)
     deviation_m: PosFloat = 0.05

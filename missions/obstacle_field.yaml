@@ -30,13 +30,17 @@
 # collision past in GOAL toward the aim turned by one of those angles, before an
 # escape point is searched: shorter flights at 3-6 m/s, not fewer contacts there
 # (off by default; docs/results.md, "Turned aims, and 60 worlds at speed").
+# `planner: {flown: {enabled: true}}` checks the path the vehicle is predicted to
+# fly from its own state (PX4's loop, app/planning/loop.py), not the plan alone:
+# one contact fewer at 4-6 m/s, slower there (off by default; docs/results.md,
+# "The path flown, checked").
 # To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,
 #                      margin_steps: 0, margin_planes: 0, exit_when_goal_free: false, backout_m: 0.0,
 #                      yaw_follow_speed_m_s: 0.0, yaw_scan_deg: 0.0, face_from_rest_deg: 0.0,
 #                      near_climb_deg: 0.0, pass_carry_m: 0.0},
 #            point_memory: {enabled: false}, views: {enabled: false}, route: {enabled: false},
-#            arrival: {at_cruise: false}, flown: {enabled: false}}
+#            arrival: {at_cruise: false}}
 #
 #   depthpilot check missions/obstacle_field.yaml
 #   depthpilot run missions/obstacle_field.yaml

@@ -106,6 +106,15 @@ G(ESCAPE -> GOAL) fires there at any speed, or at the carried reference at rest
 (a rollout that curved past the point's side). A dead end remembered is the escape
 point, not its carried reference.
 
+Flown path (an extension, ``planner.flown``, off by default and in the thesis preset): the
+vehicle flies each plan a few tenths of a metre off at speed, most where one plan
+joins the next. The first rollout a check finds FREE is flown forward through a
+model of PX4's loop (:class:`~app.planning.loop.FlownPath`) from the vehicle's state
+over the rest of the queue and the rollout; where that path strays more than
+``flown.deviation_m`` from the rollout, it is checked too, and a COLLISION on it,
+even past where it leaves the view, is the rollout's (:class:`CollisionPredicted`
+says ``flown``): the escape search starts there, as for the plan's own.
+
 "Stuck" (thesis Fig. 5.13) is no admissible patch, or no progress toward the goal
 (``goal_tolerance_m`` closer, or a route that much shorter), for
 ``stuck_timeout_s``; the outcome becomes STUCK and the planner stops producing

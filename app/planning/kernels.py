@@ -10,7 +10,8 @@ cost a few microseconds each whatever their size; :func:`seen_add_kernel` merges
 frame's returns into the seen map, :func:`grow_cells_kernel` grows its cells by
 the route's inflation, :func:`route_search_kernel` is the route's A* search
 over them and :func:`in_sight_kernel` finds its aim, the farthest point in
-straight sight. All are compiled ahead of their first call (the signatures are given,
+straight sight; :func:`flown_kernel` rolls PX4's cascade forward over the queue and
+a plan (:class:`app.planning.loop.FlownPath`). All are compiled ahead of their first call (the signatures are given,
 and the machine code is cached beside the module), allocate only their outputs and
 a few scratch arrays, and release the GIL, so the setpoint streamer's thread runs
 while they do. The arithmetic is the interpreter's, operation for operation: IEEE

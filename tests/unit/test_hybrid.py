@@ -1071,6 +1071,8 @@ def test_blocked_at_rest_by_rollouts_that_only_leave_the_view_it_faces_the_way_o
 
 # ------------------------------------------------------------------ the flown path
 
+FLOWN = CFG.model_copy(update={"flown": FlownConfig(enabled=True)})
+
 
 def test_a_plan_clear_of_a_box_is_a_collision_when_the_vehicle_would_fly_into_it() -> None:
     # the queued end and the rollout run along y = 0, 0.85 m clear of a box at
@@ -1080,7 +1082,7 @@ def test_a_plan_clear_of_a_box_is_a_collision_when_the_vehicle_would_fly_into_it
     qe = _qe(1.2, (0.4, 0.0, 1.5), (2.0, 0.0, 0.0))
     off = _vs(1.0, (0.0, 0.0, 1.5), (2.0, 2.0, 0.0))
     on = _vs(1.0, (0.0, 0.0, 1.5), (2.0, 0.0, 0.0))
-    pl = _planner()
+    pl = _planner(FLOWN)
     assert pl.flown is not None
     st = pl.initial_state(_vs(0.0), GOAL)
     st1, patch, events = pl.step(st, off, frame, qe)
@@ -1094,15 +1096,15 @@ def test_a_plan_clear_of_a_box_is_a_collision_when_the_vehicle_would_fly_into_it
     # the vehicle flying along the plan: the same rollout is flown
     st2, patch, events = pl.step(st, on, frame, qe)
     assert patch is not None and st2.mode is Mode.GOAL and events == ()
-    # and with the flown path off, the plan alone decides, as in the thesis
-    off_pl = _planner(CFG.model_copy(update={"flown": FlownConfig(enabled=False)}))
-    assert off_pl.flown is None
+    # and with the flown path off (the default), the plan alone decides, as in the thesis
+    off_pl = _planner()
+    assert off_pl.flown is None and CFG.flown == FlownConfig(enabled=False)
     st3, patch, events = off_pl.step(off_pl.initial_state(_vs(0.0), GOAL), off, frame, qe)
     assert patch is not None and st3.mode is Mode.GOAL and events == () and st3.vehicle is None
 
 
 def test_the_flown_path_starts_from_the_vehicle_and_flies_the_queue_before_the_rollout() -> None:
-    pl = _planner()
+    pl = _planner(FLOWN)
     st = pl.initial_state(_vs(0.0), GOAL)
     st1, patch, _ = pl.step(st, _vs(1.0, (0.0, 0.0, 1.5), (1.0, 0.0, 0.0)), _render((0, 0, 1.5)), _qe(1.0, (0.0, 0.0, 1.5), (1.0, 0.0, 0.0)))
     assert patch is not None and st1.queued is not None
