@@ -10,11 +10,11 @@ cost a few microseconds each whatever their size; :func:`seen_add_kernel` merges
 frame's returns into the seen map, :func:`grow_cells_kernel` grows its cells by
 the route's inflation, :func:`route_search_kernel` is the route's A* search
 over them and :func:`in_sight_kernel` finds its aim, the farthest point in
-straight sight; :func:`flown_kernel` rolls PX4's cascade forward over the queue and
-a plan (:class:`app.planning.loop.FlownPath`). All are compiled ahead of their first call (the signatures are given,
-and the machine code is cached beside the module), allocate only their outputs and
-a few scratch arrays, and release the GIL, so the setpoint streamer's thread runs
-while they do. The arithmetic is the interpreter's, operation for operation: IEEE
+straight sight; :func:`flown_kernel` rolls PX4's cascade forward over the queue
+and a plan (:class:`app.planning.loop.FlownPath`). All are compiled ahead of their
+first call (the signatures are given, and the machine code is cached beside the
+module), allocate only their outputs and a few scratch arrays, and release the
+GIL, so the setpoint streamer's thread runs while they do. The arithmetic is the interpreter's, operation for operation: IEEE
 double precision with no reassociation or fused multiply-add (numba's default), so
 the results are the same floats the Python loops gave. The route search replaced
 scipy's Dijkstra, not a Python loop: its routes are as short, but of several
@@ -1016,11 +1016,10 @@ def flown_kernel(p0, v0, R, LP, LV, LA, P, V, A, k, carry, lag, prm):  # type: i
     ff = 1.0 + kd_xy + tau * drag
     ffz = 1.0 + tau * drag
     dev = 0.0
-    for c in range(min(k, m + n)):  # plan samples already past: where the vehicle is
-        if c >= m:
-            out[c - m, 0] = px
-            out[c - m, 1] = py
-            out[c - m, 2] = pz
+    for i in range(min(k, m + n) - m):  # plan samples already past: where the vehicle is
+        out[i, 0] = px
+        out[i, 1] = py
+        out[i, 2] = pz
     for c in range(k, m + n):
         if c >= m:
             i = c - m

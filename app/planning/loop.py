@@ -323,9 +323,10 @@ class FlownPath:
         period before ``t_s[0]``. The vehicle's state (``p_W``, ``v_W``, ``R_WB``) at
         ``stamp_s`` is carried at its velocity to the first setpoint at or after it,
         and flown from there; plan samples already past are where it is. The
-        setpoint that acts in each step is the one sent ``delay_s`` earlier, the
-        first one for steps before it. ``params``: :meth:`params` at the period, if
-        already made.
+        setpoint that acts in each step is the one sent ``delay_s`` earlier (in whole
+        periods, a half rounded up), the first one for steps before it. ``params``:
+        :meth:`params` at the period, if already made; its period is then the one
+        stepped at.
 
         Raises
         ------
@@ -335,7 +336,9 @@ class FlownPath:
         n = len(t_s)
         if n < 2:
             raise ValueError("FlownPath: a plan needs at least two samples")
-        dt = float(t_s[1] - t_s[0])
+        # the period: the parameters' (the planner's T_s), not the difference of two
+        # stamps, which rounding moves by ulps
+        dt = float(t_s[1] - t_s[0]) if params is None else float(params[0])
         LP, LV, LA = (_NO_SETPOINTS,) * 3 if lead is None else lead
         m = len(LP)
         t_first = float(t_s[0]) - m * dt
@@ -344,25 +347,11 @@ class FlownPath:
             raise ValueError(f"FlownPath: no setpoint at or after t = {stamp_s:.3f} s (last {float(t_s[-1]):.3f} s)")
         carry = t_first + k * dt - stamp_s
         prm = self.params(dt) if params is None else params
-        lag = int(round(self.delay_s / dt))
+        # the delay in whole periods, a half rounded up (0.07 s at 50 Hz is 3.5 periods,
+        # and the stamps' rounding must not decide between 3 and 4)
+        lag = int(math.floor(self.delay_s / dt + 0.5 + 1e-6))
         out, dev2 = flown_kernel(p_W, v_W, R_WB, LP, LV, LA, P, V, A, k, carry, lag, prm)
         return out, math.sqrt(dev2)
-
-    def predict(
-        self,
-        stamp_s: float,
-        p_W: NDArray[np.float64],
-        v_W: NDArray[np.float64],
-        R_WB: NDArray[np.float64],
-        t_s: NDArray[np.float64],
-        P: NDArray[np.float64],
-        V: NDArray[np.float64],
-        A: NDArray[np.float64],
-    ) -> tuple[int, NDArray[np.float64]]:
-        """(k, positions): :meth:`fly` without a lead, from the first sample k at or after ``stamp_s`` on."""
-        out, _ = self.fly(stamp_s, p_W, v_W, R_WB, t_s, P, V, A)
-        k = max(0, math.ceil((stamp_s - float(t_s[0])) / float(t_s[1] - t_s[0]) - 1e-6))
-        return k, out[k:]
 
 
 _NO_SETPOINTS = np.zeros((0, 3))

@@ -41,8 +41,8 @@ def _level(a_xy=(0.0, 0.0)) -> np.ndarray:
 def test_a_vehicle_at_rest_under_a_hover_setpoint_stays_there() -> None:
     fp = FlownPath()
     plan = _plan(0.0, 60, (1.0, 2.0, 1.5), (0.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0))
-    k, path = fp.predict(0.0, plan.p_W[0], np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
-    assert k == 0 and path.shape == (60, 3)
+    path, farthest = fp.fly(0.0, plan.p_W[0], np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+    assert path.shape == (60, 3) and farthest < 1e-12
     np.testing.assert_allclose(path, plan.p_W, atol=1e-12)
 
 
@@ -50,13 +50,14 @@ def test_a_vehicle_on_a_consistent_plan_stays_on_it_behind_by_the_delay() -> Non
     # cruising at 3 m/s against the drag: level thrust tilted for D v, on the plan
     plan = _plan(0.0, 150, (0.0, 0.0, 1.5), (3.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0))
     args = (0.0, plan.p_W[0], plan.v_W[0], _level((3.0, 0.0)), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
-    _, path = FlownPath(drag_per_s=1.0, delay_s=0.0).predict(*args)
+    path, _ = FlownPath(drag_per_s=1.0, delay_s=0.0).fly(*args)
     assert float(np.max(np.linalg.norm(path - plan.p_W, axis=1))) < 0.01
     # each setpoint acting 0.1 s late, the vehicle falls behind toward 3 m/s x 0.1 s
     # (at the position loop's pace, about a second an e-fold)
-    _, late = FlownPath(drag_per_s=1.0, delay_s=0.1).predict(*args)
+    late, farthest = FlownPath(drag_per_s=1.0, delay_s=0.1).fly(*args)
     lag = plan.p_W[:, 0] - late[:, 0]
     assert np.all(np.diff(lag) >= -1e-9) and 0.2 < lag[-1] <= 0.3 + 1e-9
+    assert farthest == pytest.approx(float(np.max(np.linalg.norm(late - plan.p_W, axis=1))))
     np.testing.assert_allclose(late[:, 1:], plan.p_W[:, 1:], atol=1e-9)
 
 
@@ -64,7 +65,7 @@ def test_a_vehicle_moving_off_the_plan_overshoots_toward_its_velocity_and_comes_
     # the plan holds still; the vehicle passes its start at 2 m/s sideways
     fp = FlownPath()
     plan = _plan(0.0, 150, (0.0, 0.0, 1.5), (0.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0))
-    _, path = fp.predict(0.0, plan.p_W[0], np.array([0.0, 2.0, 0.0]), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+    path, _ = fp.fly(0.0, plan.p_W[0], np.array([0.0, 2.0, 0.0]), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
     y = path[:, 1]
     assert 0.3 < float(y.max()) < 1.5  # carried on before the braking takes hold
     assert abs(float(y[-1])) < 0.5 * float(y.max())  # and pulled back toward the plan
@@ -74,7 +75,7 @@ def test_a_vehicle_moving_off_the_plan_overshoots_toward_its_velocity_and_comes_
 def test_the_horizontal_acceleration_is_bounded_by_the_tilt_and_its_onset_by_the_jerk() -> None:
     fp = FlownPath(drag_per_s=0.0, tilt_max_deg=30.0, onset_jerk_m_s3=8.0, delay_s=0.0)
     far = _plan(0.0, 200, (100.0, 0.0, 1.5), (0.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0))
-    _, path = fp.predict(0.0, np.array([0.0, 0.0, 1.5]), np.zeros(3), np.eye(3), far.t_s, far.p_W, far.v_W, far.a_W)
+    path, _ = fp.fly(0.0, np.array([0.0, 0.0, 1.5]), np.zeros(3), np.eye(3), far.t_s, far.p_W, far.v_W, far.a_W)
     v = np.diff(path[:, 0]) / T
     a = np.diff(v) / T
     assert float(a.max()) <= G_M_S2 * math.tan(math.radians(30.0)) + 1e-6
@@ -86,8 +87,8 @@ def test_the_delay_holds_the_response_back() -> None:
     plan = _plan(0.0, 50, (0.0, 0.0, 1.5), (0.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0))
     plan = Trajectory(plan.t_s, plan.p_W + np.where(plan.t_s[:, None] > 0.0, [1.0, 0.0, 0.0], 0.0), plan.v_W, plan.a_W, plan.yaw_rad)
     start = np.array([0.0, 0.0, 1.5])
-    _, now = FlownPath(delay_s=0.0).predict(0.0, start, np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
-    _, late = FlownPath(delay_s=0.2).predict(0.0, start, np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+    now, _ = FlownPath(delay_s=0.0).fly(0.0, start, np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+    late, _ = FlownPath(delay_s=0.2).fly(0.0, start, np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
     assert float(now[8, 0]) > 0.0
     np.testing.assert_allclose(late[:10, 0], 0.0, atol=1e-12)  # the step acts after 10 periods
 
@@ -95,18 +96,34 @@ def test_the_delay_holds_the_response_back() -> None:
 def test_the_start_is_the_first_setpoint_at_or_after_the_state_and_is_carried_there() -> None:
     fp = FlownPath()
     plan = _plan(1.0, 20, (0.0, 0.0, 1.5), (1.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0))
-    k, path = fp.predict(1.05, np.array([0.05, 0.0, 1.5]), np.array([1.0, 0.0, 0.0]), _level((1.0, 0.0)), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
-    assert k == 3 and len(path) == 17
-    assert path[0, 0] == pytest.approx(0.05 + 1.0 * (plan.t_s[3] - 1.05))
+    path, _ = fp.fly(1.05, np.array([0.05, 0.0, 1.5]), np.array([1.0, 0.0, 0.0]), _level((1.0, 0.0)), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+    assert len(path) == 20
+    # sample 3 (t = 1.06) is the first at or after the state: carried there at its velocity
+    assert path[3, 0] == pytest.approx(0.05 + 1.0 * (plan.t_s[3] - 1.05))
+    # the samples already past are where the vehicle is
+    np.testing.assert_array_equal(path[:3], np.broadcast_to(path[3], (3, 3)))
+
+
+def test_a_lead_is_flown_before_the_plan() -> None:
+    # the vehicle at the lead's start: flying lead and plan, or the two as one plan,
+    # gives the same path at the plan's samples
+    fp = FlownPath()
+    whole = _plan(0.0, 80, (0.0, 0.0, 1.5), (0.0, 0.0, 0.0), lambda t: (1.0, 0.5, 0.0) if t < 0.6 else (0.0, 0.0, 0.0))
+    m = 30
+    args = (0.0, whole.p_W[0], np.zeros(3), np.eye(3))
+    led, farthest = fp.fly(*args, whole.t_s[m:], whole.p_W[m:], whole.v_W[m:], whole.a_W[m:], lead=(whole.p_W[:m], whole.v_W[:m], whole.a_W[:m]))
+    alone, _ = fp.fly(*args, whole.t_s, whole.p_W, whole.v_W, whole.a_W)
+    np.testing.assert_allclose(led, alone[m:], atol=1e-12)
+    assert farthest == pytest.approx(float(np.max(np.linalg.norm(led - whole.p_W[m:], axis=1))))
 
 
 def test_bad_input_is_refused() -> None:
     fp = FlownPath()
     plan = _plan(0.0, 5, (0.0, 0.0, 1.5), (0.0, 0.0, 0.0), lambda t: (0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="no setpoint at or after"):
-        fp.predict(1.0, plan.p_W[0], np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
+        fp.fly(1.0, plan.p_W[0], np.zeros(3), np.eye(3), plan.t_s, plan.p_W, plan.v_W, plan.a_W)
     with pytest.raises(ValueError, match="at least two"):
-        fp.predict(0.0, plan.p_W[0], np.zeros(3), np.eye(3), plan.t_s[:1], plan.p_W[:1], plan.v_W[:1], plan.a_W[:1])
+        fp.fly(0.0, plan.p_W[0], np.zeros(3), np.eye(3), plan.t_s[:1], plan.p_W[:1], plan.v_W[:1], plan.a_W[:1])
     for kw in ({"drag_per_s": -1.0}, {"attitude_tau_s": 0.0}, {"onset_jerk_m_s3": math.nan}, {"tilt_max_deg": 90.0}):
         with pytest.raises(ValueError, match="FlownPath"):
             FlownPath(**kw)
@@ -151,7 +168,7 @@ def test_it_predicts_the_simulated_autopilot_through_a_turn_far_better_than_the_
         flown.append(sim.state.p_W.copy())
     assert state is not None
     truth = np.array(flown)  # the position after each setpoint's period: at t_s[k + 1]
-    _, pred = FlownPath(drag_per_s=1.0).predict(
+    pred, _ = FlownPath(drag_per_s=1.0).fly(
         float(plan.t_s[join]), state.p_W, state.v_W, state.R_WB, plan.t_s[join:], plan.p_W[join:], plan.v_W[join:], plan.a_W[join:]
     )
     actual = np.vstack([state.p_W, truth[join:-1]])  # at t_s[join:]
