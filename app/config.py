@@ -537,9 +537,9 @@ class FlownConfig(_Model):
     queue and the rollout; where that path strays more than ``deviation_m`` from
     the plan it is checked too, and a COLLISION on it is the rollout's (the escape
     search starts there). Off (the default, and the thesis): the plan alone is
-    checked. Measured in lockstep sweeps it cleared one of three contacts at
-    4-6 m/s and cost time at speed (docs/results.md, "The path flown, checked"),
-    so it is not the default.
+    checked. Measured in lockstep sweeps it left as many contacts at 4-6 m/s
+    (one in another world) and cost time at speed (docs/results.md, "The path
+    flown, checked"), so it is not the default.
     """
 
     enabled: StrictBool = False

@@ -32,7 +32,7 @@
 # (off by default; docs/results.md, "Turned aims, and 60 worlds at speed").
 # `planner: {flown: {enabled: true}}` checks the path the vehicle is predicted to
 # fly from its own state (PX4's loop, app/planning/loop.py), not the plan alone:
-# one contact fewer at 4-6 m/s, slower there (off by default; docs/results.md,
+# as many contacts at 4-6 m/s, slower there (off by default; docs/results.md,
 # "The path flown, checked").
 # To fly the thesis's:
 #   planner: {escape: {directions: 4, planes: 1, goal_line_weight: 0.0, memory_s: 0.0,

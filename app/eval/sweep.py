@@ -29,6 +29,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -735,6 +736,10 @@ def parse_floats(text: str, option: str) -> tuple[float, ...]:
     return values
 
 
+def _terminated(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def sweep_command(args: Any) -> int:
     """``depthpilot sweep``: parse the options, run the sweep, print the table or JSON.
 
@@ -755,8 +760,15 @@ def sweep_command(args: Any) -> int:
         timeout_s=args.timeout,
     )
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
-    summary = run_sweep(spec, args.out, workers=workers, executor=args.executor, scheduler=args.scheduler,
-                        plots=not args.no_plots, overwrite=args.overwrite)
+    # SIGTERM (a job scheduler's stop, `kill`) ends the sweep as Ctrl-C does: the
+    # records flown so far stay in runs.jsonl and the worker processes are shut
+    # down, instead of the process dying at once and leaving them running
+    previous = signal.signal(signal.SIGTERM, _terminated)
+    try:
+        summary = run_sweep(spec, args.out, workers=workers, executor=args.executor, scheduler=args.scheduler,
+                            plots=not args.no_plots, overwrite=args.overwrite)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import re
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -395,3 +396,64 @@ def test_a_sweep_that_cannot_be_flown_is_refused_up_front(kw, message) -> None:
     mission = load_mission("missions/obstacle_field.yaml")
     with pytest.raises(UsageError, match=re.escape(message)):
         SweepSpec(mission=mission, **{"seeds": range(1), "camera_scale": 0.5, **kw})
+
+
+def _children(pid: int) -> set[int]:
+    """The live processes whose parent is ``pid`` (Linux /proc)."""
+    out = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.add(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_a_terminated_sweep_keeps_its_records_and_leaves_no_worker_running(tiny_yaml, tmp_path):
+    import signal
+    import subprocess
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "app", "sweep", str(tiny_yaml), "--seeds", "0:40", "--planner", "hybrid"]
+    cmd += ["--workers", "2", "--camera-scale", "0.25", "--no-plots", "--out", str(out)]
+    # stderr to a file: a worker left running would hold a pipe open
+    log = tmp_path / "stderr.txt"
+    workers: set[int] = set()
+    with log.open("w") as err_file:
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err_file)
+        try:
+            jsonl = out / "runs.jsonl"
+            deadline = time.monotonic() + 300.0
+            while not (jsonl.exists() and jsonl.read_text().count("\n") >= 1):
+                assert proc.poll() is None, log.read_text()
+                assert time.monotonic() < deadline, "no run finished in 300 s"
+                time.sleep(0.2)
+            workers = _children(proc.pid)
+            assert workers  # the pool's processes (and its resource tracker)
+            proc.send_signal(signal.SIGTERM)
+            rc = proc.wait(timeout=120)
+            deadline = time.monotonic() + 30.0
+            while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+                time.sleep(0.2)
+            left = [p for p in workers if _alive(p)]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            for p in workers:
+                if _alive(p):
+                    os.kill(p, signal.SIGKILL)
+    assert rc == 130 and "interrupted" in log.read_text()
+    assert not left, f"worker processes {left} still running after the sweep ended"
+    # what was flown before the stop is kept, one whole record a line
+    records = _read_jsonl(out / "runs.jsonl")
+    assert 1 <= len(records) < 40 and all(r["planner"] == "hybrid" for r in records)
