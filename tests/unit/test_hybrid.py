@@ -1075,8 +1075,9 @@ FLOWN = CFG.model_copy(update={"flown": FlownConfig(enabled=True)})
 
 
 def test_a_plan_clear_of_a_box_is_a_collision_when_the_vehicle_would_fly_into_it() -> None:
-    # the queued end and the rollout run along y = 0, 0.85 m clear of a box at
-    # y >= 0.9; the vehicle, behind the queued end, still moves sideways at 2 m/s
+    # the queued end and the rollout run along y = 0, a box's near face at y = 0.9
+    # (0.73 m beyond the body); the vehicle, behind the queued end, still moves
+    # sideways at 2 m/s
     box = [((2.75, 1.2, 1.5), (1.5, 0.6, 3.0))]
     frame = _render((0, 0, 1.5), box)
     qe = _qe(1.2, (0.4, 0.0, 1.5), (2.0, 0.0, 0.0))
