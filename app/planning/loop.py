@@ -260,7 +260,11 @@ class FlownPath:
     holding the altitude). The velocity integrators are taken as settled (the
     feed-forward of the drag leaves them little to hold). A model, not PX4: what it
     is for is the path's shape after a join, in the tenths of a metre the shield's
-    margins do not cover.
+    margins do not cover. The simulator's cascade (:class:`app.sim.controller.Px4Controller`
+    with its attitude and rate loops) is the fuller model, but costs tens of
+    microseconds a step in the interpreter; this one is a compiled loop of about
+    100 steps a plan (:func:`app.planning.kernels.flown_kernel`, about 12 us with
+    its call), cheap enough for every check.
     """
 
     gains: Px4PositionGains = Px4PositionGains()
