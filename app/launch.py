@@ -29,6 +29,7 @@ from typing import Any, Callable, Iterator, TextIO
 from app.config import load_mission, load_world
 from app.errors import DepthpilotError, FlightLogError, OperatorError, UsageError, VehicleError
 from app.runtime.realtime import DEFAULT_PRIORITY
+from app.signals import raise_interrupt, sigterm_as_interrupt
 
 __all__ = ["RunArgs", "run_command", "SimProcess", "free_port", "planner_placement"]
 
@@ -288,12 +289,11 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     """What ``depthpilot run`` does; returns the exit code (0 only for success)."""
     say = sys.stderr if args.json else out
     with notice_if_slow(lambda: print(_COMPILING, file=say, flush=True), _SLOW_IMPORT_S):
+        import app.runtime.supervisor  # the planner's compiled loops load with it (:func:`_fly_and_report`)
         from app.flightlog.writer import FlightLogWriter
-        from app.runtime.collector import CollectorWatch, freeze_heap
-        from app.runtime.depth import DepthRecorder, check_depth_source, open_depth_source
-        from app.runtime.operator import ControlServer, serve_during, server_keys_for
-        from app.runtime.supervisor import Supervisor
-        from app.runtime.vehicle import MavsdkVehicle, check_connection_url
+        from app.runtime.depth import check_depth_source
+        from app.runtime.operator import server_keys_for
+        from app.runtime.vehicle import check_connection_url
 
     cfg = load_mission(args.mission)
     step_in = planner_placement(args.planner_in)
@@ -343,6 +343,20 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         if args.log_dir is None:
             raise
         raise UsageError(f"--log {err}") from None
+    with sigterm_as_interrupt():  # SIGTERM stops the simulator too, as Ctrl-C does
+        return _fly_and_report(args, cfg, run_dir, flight_log, operator_cfg, control_keys, step_in, say, out)
+
+
+def _fly_and_report(
+    args: RunArgs, cfg: Any, run_dir: Path, flight_log: Any, operator_cfg: Any, control_keys: Any, step_in: str,
+    say: TextIO, out: TextIO,
+) -> int:
+    """:func:`run_command` from its run directory on: start the simulator, fly, write the result."""
+    from app.runtime.collector import CollectorWatch, freeze_heap
+    from app.runtime.depth import DepthRecorder, open_depth_source
+    from app.runtime.operator import ControlServer, serve_during
+    from app.runtime.supervisor import Supervisor
+    from app.runtime.vehicle import MavsdkVehicle
 
     def progress(line: str) -> None:
         print(line, file=say, flush=True)
@@ -374,6 +388,12 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         control = ControlServer(operator_cfg.control_url, supervisor, control_keys, fallback_url=fallback)
 
         async def fly() -> Any:
+            # in flight SIGTERM is Ctrl-C: the flight is cancelled and the supervisor
+            # makes its safe stop (asyncio cancels the main task so on SIGINT)
+            main = asyncio.current_task()
+            assert main is not None
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # (not the main thread)
+                asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, main.cancel)
             try:
                 async with control:
                     progress(
@@ -388,6 +408,8 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         heap = freeze_heap()
         with CollectorWatch() as collector:
             report = asyncio.run(fly())
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, raise_interrupt)  # (the closed loop left it at the default)
         flown = True
         if recorder is not None:
             recorder.close()
@@ -395,11 +417,13 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         if sim is not None:
             sim_status = sim.stop()
         flight_log.close()
-        if not flown and flight_log.records == 0:
-            # failed before the first record (the simulator, the control socket, the
-            # link): nothing was flown, and the same --log may be given again
+        # failed before the first record (the simulator, the control socket), or the
+        # autopilot never heard (the link; the safe stop's event is all the log holds):
+        # nothing was flown, and the same --log may be given again
+        unflown = (not flown and flight_log.records == 0) or (flown and not supervisor.link_up)
+        if unflown:
             _remove_unflown(run_dir)
-    result = _result_json(cfg, report, sim_status, run_dir)
+    result = _result_json(cfg, report, sim_status, None if unflown else run_dir)
     result["planner_in"] = supervisor.step_in
     if supervisor.step_ms:
         steps = sorted(supervisor.step_ms)
@@ -414,8 +438,9 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     result["health"] = supervisor.health()
     # the cycle collector's passes in the run, after the startup heap was frozen
     result["collector"] = {"frozen_objects": heap.frozen_objects, "freeze_ms": round(heap.collect_ms, 1), **collector.summary()}
-    (run_dir / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    if not unflown:
+        (run_dir / "result.json").write_text(json.dumps(result, indent=2) + "\n")
     if not args.json:
-        progress(f"outcome: {result['outcome']}  ({run_dir})")
+        progress(f"outcome: {result['outcome']}" + ("  (nothing flown, no run directory kept)" if unflown else f"  ({run_dir})"))
     print(json.dumps(result), file=out, flush=True)
     return 0 if result["outcome"] == "success" else 1

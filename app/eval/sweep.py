@@ -29,7 +29,6 @@ import json
 import math
 import multiprocessing
 import os
-import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -45,6 +44,7 @@ from pydantic import ValidationError
 from app.config import EscapeConfig, ObstacleFieldMission, PlannerKind, load_mission, validation_summary
 from app.errors import UsageError
 from app.perception.camera import DepthFrame
+from app.signals import sigterm_as_interrupt
 
 __all__ = [
     "A_MAX_CAP_M_S2",
@@ -736,10 +736,6 @@ def parse_floats(text: str, option: str) -> tuple[float, ...]:
     return values
 
 
-def _terminated(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def sweep_command(args: Any) -> int:
     """``depthpilot sweep``: parse the options, run the sweep, print the table or JSON.
 
@@ -763,12 +759,9 @@ def sweep_command(args: Any) -> int:
     # SIGTERM (a job scheduler's stop, `kill`) ends the sweep as Ctrl-C does: the
     # records flown so far stay in runs.jsonl and the worker processes are shut
     # down, instead of the process dying at once and leaving them running
-    previous = signal.signal(signal.SIGTERM, _terminated)
-    try:
+    with sigterm_as_interrupt():
         summary = run_sweep(spec, args.out, workers=workers, executor=args.executor, scheduler=args.scheduler,
                             plots=not args.no_plots, overwrite=args.overwrite)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -262,6 +262,7 @@ class Supervisor:
         self._flight_done = False
         self._offboard_used = False
         self._outcome: Outcome | None = None
+        self.link_up = False  # the autopilot was heard (a run that never heard it flew nothing)
 
     # ------------------------------------------------------------------ records
 
@@ -492,6 +493,7 @@ class Supervisor:
             tg.create_task(self.stepper.start(), name="mission-process")
             self._phase = "connecting"
             await self.vehicle.connect()
+            self.link_up = True
             self._raise_link()
             self._phase = "preflight_checks"
             self.progress("autopilot connected; waiting for health")

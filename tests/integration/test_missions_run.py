@@ -5,6 +5,8 @@ process on free ports; depth comes over ZMQ)."""
 from __future__ import annotations
 
 import json
+import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -99,3 +101,77 @@ def test_a_bad_mission_file_flies_nothing_and_exits_2(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [f"depthpilot: {bad}:4 planner.t_safety_s: must be < t_h_s"]
     assert proc.stdout == ""
+
+
+def _simulators_of(run_dir: Path) -> list[int]:
+    """Live processes of the built-in simulator that writes its status into ``run_dir`` (Linux /proc)."""
+    mark = str(run_dir / "sim_status.json").encode()
+    out = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            parts = cmdline.read_bytes().split(b"\0")
+            state = (cmdline.parent / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if b"app.sim" in parts and mark in parts and state != "Z":
+            out.append(int(cmdline.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads the process table from /proc")
+def test_sigterm_in_flight_lands_and_stops_the_simulator_as_ctrl_c_does(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "run", str(ROOT / "missions" / "figure_eight.yaml"), "--json",
+         "--boot-delay", "1", "--log", str(run_dir)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )
+    sims: list[int] = []
+    try:
+        # in the air: the log holds telemetry with the vehicle armed
+        deadline = time.monotonic() + 120.0
+        log = run_dir / "log.jsonl"
+        while time.monotonic() < deadline and proc.poll() is None:
+            if log.exists() and '"armed":true' in log.read_text():
+                break
+            time.sleep(0.2)
+        sims = _simulators_of(run_dir)
+        assert proc.poll() is None and sims, "the run did not get into the air"
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+        deadline = time.monotonic() + 15.0
+        while _simulators_of(run_dir) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = _simulators_of(run_dir)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for pid in _simulators_of(run_dir):
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"the simulator {left} still runs after the run ended"
+    result = json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
+    assert proc.returncode == 1 and result["outcome"] == "aborted" and result["error"] == "interrupted", err[-2000:]
+    assert "safe stop: landing" in err
+    assert json.loads((run_dir / "result.json").read_text())["outcome"] == "aborted"
+
+
+def test_a_run_that_never_hears_the_autopilot_keeps_no_run_directory(tmp_path: Path) -> None:
+    # nothing answers on the port: the link times out (20 s), nothing is flown, and
+    # the same --log can be given again
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", "run", str(ROOT / "missions" / "figure_eight.yaml"), "--json",
+         "--connect", f"udpin://127.0.0.1:{port}", "--log", str(run_dir)],
+        capture_output=True, text=True, timeout=120, cwd=ROOT,
+    )
+    result = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
+    assert proc.returncode == 1 and result["outcome"] == "error"
+    assert result["error"].startswith(f"no autopilot heard on udpin://127.0.0.1:{port}") and result["log_dir"] is None
+    assert not run_dir.exists()
