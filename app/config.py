@@ -944,6 +944,22 @@ def _read_text(path: Path) -> str:
         raise ConfigError(f"not UTF-8 text (byte {err.start})", str(path)) from None
 
 
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, reading YAML 1.2's floats too.
+
+    PyYAML follows YAML 1.1, where an exponent needs a dot and a signed power:
+    ``1e-2`` and ``1.0e308`` would be strings, and a number field would refuse them
+    with no word why. They are floats here, as in YAML 1.2, JSON and Python.
+    """
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:\.[0-9]+|[0-9]+(?:\.[0-9]*)?)[eE][-+]?[0-9]+$"),
+    list("-+.0123456789"),
+)
+
+
 def load_yaml(path: str | Path) -> tuple[Any, _LineMap]:
     """Parse a YAML file; return the data and its line map.
 
@@ -956,8 +972,8 @@ def load_yaml(path: str | Path) -> tuple[Any, _LineMap]:
     text = _read_text(path)
     lines = _LineMap(str(path))
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        node = yaml.compose(text, Loader=_Loader)
+        data = yaml.load(text, Loader=_Loader)
     except yaml.MarkedYAMLError as err:
         mark = err.problem_mark or err.context_mark
         line = mark.line + 1 if mark is not None else None

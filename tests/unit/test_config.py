@@ -161,6 +161,18 @@ def test_a_key_given_twice_is_an_error_not_the_last_one_silently(tmp_path) -> No
     load_mission(write(tmp_path, "mission: obstacle_field\nplanner:\n  views: {enabled: true}\n  route: {enabled: true}\n"))
 
 
+def test_an_exponent_without_a_dot_or_a_sign_is_a_number_as_in_yaml_1_2(tmp_path) -> None:
+    # YAML 1.1 (PyYAML) reads 1e-2 and 1.0e308 as text
+    m = load_mission(write(tmp_path, "mission: figure_eight\ntimeout_s: 1.2e2\nvehicle: {camera: {noise_k_per_m: 1e-2}}\n"))
+    assert m.timeout_s == 120.0 and m.vehicle.camera.noise_k_per_m == 0.01
+    assert load_mission(write(tmp_path, "mission: figure_eight\ntimeout_s: 5E+1\n")).timeout_s == 50.0
+    # what is not a number stays text, and a number field says so
+    with pytest.raises(ConfigError, match="timeout_s"):
+        load_mission(write(tmp_path, "mission: figure_eight\ntimeout_s: 1e\n"))
+    with pytest.raises(ConfigError, match="timeout_s"):
+        load_mission(write(tmp_path, "mission: figure_eight\ntimeout_s: 1e400\n"))  # inf
+
+
 def test_check_reports_every_file_and_fails_if_any_is_bad(tmp_path, capsys) -> None:
     bad = write(tmp_path, "mission: figure_eight\ntimeout_s: true\n", "bad.yaml")
     worse = write(tmp_path, "mission: figure_eight\nlaps: 0\n", "worse.yaml")
