@@ -10,7 +10,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["write_plots"]
+__all__ = ["PLOT_FILES", "write_plots"]
+
+# every file write_plots may write into a sweep's directory
+PLOT_FILES = ("time_to_goal.png", "success_vs_density.png", "success_vs_speed.png")
 
 
 def _figure(width_in: float = 6.4, height_in: float = 4.0) -> Any:
@@ -86,12 +89,12 @@ def write_plots(records: Sequence[dict[str, Any]], summary: dict[str, Any], out_
     """
     out = Path(out_dir)
     planners = list(summary["planners"])
-    paths = [_time_to_goal(records, planners, out / "time_to_goal.png")]
+    paths = [_time_to_goal(records, planners, out / PLOT_FILES[0])]
     for key, x_key, x_label, title, name in (
         ("by_density", "density_per_m2", "nominal obstacle density (1/m^2 of field region)",
-         "success against obstacle density", "success_vs_density.png"),
+         "success against obstacle density", PLOT_FILES[1]),
         ("by_speed", "v_max_m_s", "cruise speed limit v_max (m/s)", "success against cruise speed",
-         "success_vs_speed.png"),
+         PLOT_FILES[2]),
     ):
         values = {row[x_key] for rows in summary[key].values() for row in rows if row[x_key] is not None}
         path = out / name

@@ -23,12 +23,12 @@ and object store, far more than a map over picklable specs needs.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import math
 import multiprocessing
-import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -43,6 +43,7 @@ from pydantic import ValidationError
 
 from app.config import EscapeConfig, ObstacleFieldMission, PlannerKind, load_mission, validation_summary
 from app.errors import UsageError
+from app.launch import usable_cpus
 from app.perception.camera import DepthFrame
 from app.signals import sigterm_as_interrupt
 
@@ -208,11 +209,16 @@ class SweepSpec:
                 f"--camera-scale: {self.camera_scale:g} renders the {cam.width_px}x{cam.height_px} camera at {w}x{h}, "
                 f"under {MIN_IMAGE_PX} px a side"
             )
-        if self.timeout_s is not None and not self.timeout_s > 0:
-            raise UsageError(f"--timeout: must be > 0 s, got {self.timeout_s}")
+        if self.timeout_s is not None and not (self.timeout_s > 0 and math.isfinite(self.timeout_s)):
+            raise UsageError(f"--timeout: must be a finite number > 0 s, got {self.timeout_s}")
         twice = sorted({p for p in self.planners if self.planners.count(p) > 1})
         if twice:
             raise UsageError(f"--planner: {', '.join(twice)} given twice (each planner flies every world once)")
+        for option, values in (("--densities", self.densities), ("--speeds", self.speeds_m_s)):
+            again = sorted({v for v in values if v is not None and values.count(v) > 1})
+            if again:
+                # the same worlds flown twice would count as independent runs
+                raise UsageError(f"{option}: {', '.join(f'{v:g}' for v in again)} given twice (each value flies every world once)")
         n = len(self.seeds) * len(self.planners) * len(self.densities) * len(self.speeds_m_s)
         if n > MAX_RUNS:
             raise UsageError(f"--seeds {self.seeds.start}:{self.seeds.stop} makes {n:,} runs; a sweep flies at most {MAX_RUNS:,}")
@@ -537,6 +543,18 @@ def _map_process(specs: Sequence[RunSpec], workers: int) -> Iterator[dict[str, A
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _check_scheduler(address: str) -> None:
+    """UsageError unless ``address`` names a scheduler's host and port (a failed connect costs 20 s)."""
+    from distributed.comm.addressing import get_address_host_port
+
+    try:
+        host, _ = get_address_host_port(address)
+    except ValueError as err:
+        raise UsageError(f"--scheduler {address}: not a Dask scheduler address, such as tcp://HOST:8786 ({err})") from None
+    if not host:
+        raise UsageError(f"--scheduler {address}: not a Dask scheduler address, such as tcp://HOST:8786 (no host)")
+
+
 def _map_dask(specs: Sequence[RunSpec], workers: int, scheduler: str | None) -> Iterator[dict[str, Any]]:
     Client, LocalCluster, dask_as_completed = _import_dask()
     cluster = None
@@ -612,6 +630,8 @@ MIN_IMAGE_PX = 16
 MAX_RUNS = 1_000_000
 # the files a sweep writes in its output directory
 OUTPUT_FILES = ("runs.jsonl", "summary.json", "table.md")
+# a process (or Dask worker) each: more than a few a CPU only costs memory and start-up
+MAX_WORKERS_PER_CPU = 8
 
 
 def run_sweep(
@@ -661,31 +681,60 @@ def run_sweep(
         raise UsageError("--scheduler is for --executor dask")
     if executor == "dask":
         _import_dask()  # fail before any work
+        if scheduler is not None:
+            _check_scheduler(scheduler)
+    if not str(out_dir).strip():
+        raise UsageError("--out: the directory's name is empty")
+    cpus = usable_cpus()
+    if scheduler is None and workers > MAX_WORKERS_PER_CPU * cpus:
+        raise UsageError(f"--workers: {workers} is more than {MAX_WORKERS_PER_CPU} a CPU ({cpus} here); each is a process of its own")
+    runs = spec.runs()  # every varied mission is valid before --out is touched
+    from app.eval.plots import PLOT_FILES
+
     out = Path(out_dir)
     held = [name for name in OUTPUT_FILES if (out / name).exists()]
     if held and not overwrite:
         raise UsageError(f"--out {out}: holds an earlier sweep ({', '.join(held)}); give another directory, or --overwrite to replace it")
+    made = not out.exists()
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise UsageError(f"--out {out}: cannot create the directory ({err.strerror or err})") from err
     jsonl = out / "runs.jsonl"
+    existed = jsonl.exists()
     try:
-        f = jsonl.open("w")  # before any run: a directory that cannot be written costs no flights
+        # before any run: a directory that cannot take the records costs no flights
+        # (appending writes nothing to an earlier sweep's records)
+        with jsonl.open("a"):
+            pass
     except OSError as err:
         raise UsageError(f"--out {out}: cannot write {jsonl.name} ({err.strerror or err})") from err
+    if not existed:
+        jsonl.unlink()
     records: list[dict[str, Any]] = []
+    f: TextIO | None = None
     # records are appended as they finish (an interrupted sweep keeps what it flew),
-    # then rewritten in grid order so that the file does not depend on scheduling
-    with f:
-        runs = spec.runs()
+    # then rewritten in grid order so that the file does not depend on scheduling;
+    # an earlier sweep's files (--overwrite) are replaced at the first record, so a
+    # sweep that flies nothing (a scheduler out of reach) loses none of them
+    try:
         bar = Progress(len(runs), progress)
         results = _map_process(runs, workers) if executor == "process" else _map_dask(runs, workers, scheduler)
         for rec in results:
+            if f is None:
+                for name in (*OUTPUT_FILES, *PLOT_FILES):
+                    (out / name).unlink(missing_ok=True)
+                f = jsonl.open("w")
             records.append(rec)
             f.write(json.dumps(rec) + "\n")
             f.flush()
             bar.update(rec)
+    finally:
+        if f is not None:
+            f.close()
+        elif made:
+            with contextlib.suppress(OSError):
+                out.rmdir()  # (only when still empty)
     records.sort(key=lambda r: (r["density_scale"], r["v_max_m_s"], spec.planners.index(r["planner"]), r["seed"]))
     jsonl.write_text("".join(json.dumps(r) + "\n" for r in records))
     summary = summarize(records)
@@ -755,7 +804,7 @@ def sweep_command(args: Any) -> int:
         noise=not args.no_noise,
         timeout_s=args.timeout,
     )
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    workers = args.workers if args.workers is not None else usable_cpus()
     # SIGTERM (a job scheduler's stop, `kill`) ends the sweep as Ctrl-C does: the
     # records flown so far stay in runs.jsonl and the worker processes are shut
     # down, instead of the process dying at once and leaving them running

@@ -377,6 +377,39 @@ def test_an_earlier_sweep_is_replaced_only_with_overwrite(tiny, tmp_path) -> Non
     run_sweep(spec, out, workers=1, plots=False, overwrite=True)
 
 
+def test_a_sweep_that_flies_nothing_touches_no_earlier_sweep_and_makes_no_directory(tiny, tmp_path) -> None:
+    spec = _spec(tiny, seeds=range(1), planners=("hybrid",))
+    out = tmp_path / "s"
+    run_sweep(spec, out, workers=1, plots=True)
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    # a varied mission that is invalid (refused before --out is touched) ...
+    fast = _spec(tiny, seeds=range(1), planners=("hybrid",), speeds_m_s=(100.0,))
+    with pytest.raises(UsageError, match="the mission varied by --speeds 100 is invalid"):
+        run_sweep(fast, out, workers=1, overwrite=True)
+    with pytest.raises(UsageError, match="the mission varied by --speeds 100 is invalid"):
+        run_sweep(fast, tmp_path / "new", workers=1)
+    # ... a Dask scheduler address without a port (refused up front) ...
+    for address in ("foo", "tcp://:8786"):
+        with pytest.raises(UsageError, match=re.escape(f"--scheduler {address}: not a Dask scheduler address")):
+            run_sweep(spec, out, workers=1, executor="dask", scheduler=address, overwrite=True)
+    # ... and one that is not there (refused when the sweep connects, in 20 s, before
+    # its first record)
+    with pytest.raises(UsageError, match=re.escape("--scheduler tcp://127.0.0.1:1: cannot reach the Dask scheduler")):
+        run_sweep(spec, out, workers=1, executor="dask", scheduler="tcp://127.0.0.1:1", overwrite=True)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert not (tmp_path / "new").exists()
+
+
+def test_an_empty_output_name_and_a_worker_count_no_machine_runs_are_refused(tiny, tmp_path, monkeypatch) -> None:
+    spec = _spec(tiny, seeds=range(1), planners=("hybrid",))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(UsageError, match="--out: the directory's name is empty"):
+        run_sweep(spec, "", workers=1)
+    with pytest.raises(UsageError, match=r"--workers: 100000 is more than 8 a CPU"):
+        run_sweep(spec, tmp_path / "s", workers=100_000)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_directory_that_cannot_take_the_records_is_refused_before_any_run(tiny, tmp_path) -> None:
     out = tmp_path / "s"
     (out / "runs.jsonl").mkdir(parents=True)
@@ -390,6 +423,9 @@ def test_a_directory_that_cannot_take_the_records_is_refused_before_any_run(tiny
         (dict(planners=("hybrid", "hybrid")), "--planner: hybrid given twice"),
         (dict(seeds=range(0, 10**9)), "--seeds 0:1000000000 makes 2,000,000,000 runs; a sweep flies at most 1,000,000"),
         (dict(camera_scale=0.02), "renders the 640x360 camera at 13x7, under 16 px a side"),
+        (dict(speeds_m_s=(2.0, 3.0, 2.0)), "--speeds: 2 given twice"),
+        (dict(densities=(1.0, 1.0)), "--densities: 1 given twice"),
+        (dict(timeout_s=math.inf), "--timeout: must be a finite number > 0 s, got inf"),
     ],
 )
 def test_a_sweep_that_cannot_be_flown_is_refused_up_front(kw, message) -> None:
