@@ -1109,6 +1109,7 @@ def _resolve_includes(data: Any, lines: _LineMap, base: Path) -> Any:
                 )
             sub_data, sub_lines = load_yaml(sub_path)
             if key == "vehicle" and isinstance(sub_data, dict) and "vehicle" in sub_data:
+                _only_vehicle(sub_data, sub_lines)
                 sub_data = sub_data["vehicle"]
                 sub_lines = _shift(sub_lines, ("vehicle",))
             out[key] = sub_data
@@ -1145,12 +1146,26 @@ def load_mission(path: str | Path) -> FigureEightMission | SquareGatesMission | 
     return _validate(MissionConfig, data, lines)
 
 
+def _only_vehicle(data: dict[str, Any], lines: _LineMap) -> None:
+    """ConfigError at a vehicle file's first top-level key beside ``vehicle:`` (a section meant under it)."""
+    other = [k for k in data if k != "vehicle"]
+    if other:
+        more = f" (and {len(other) - 1} more)" if len(other) > 1 else ""
+        raise ConfigError(
+            f"unknown key{more}: a vehicle file holds only 'vehicle:', its keys indented under it",
+            lines.path,
+            lines.lines.get((other[0],)),
+            str(other[0]),
+        )
+
+
 def load_vehicle(path: str | Path) -> VehicleConfig:
     """Load a vehicle file: the keys of :class:`VehicleConfig`, under ``vehicle:``."""
     path = Path(path)
     data, lines = load_yaml(path)
     if not isinstance(data, dict) or "vehicle" not in data:
         raise ConfigError("a vehicle file has a top-level key 'vehicle'", str(path), 1)
+    _only_vehicle(data, lines)
     return _validate(VehicleConfig, data["vehicle"], _shift(lines, ("vehicle",)))
 
 

@@ -139,6 +139,16 @@ def test_included_vehicle_file_errors_name_the_included_file(tmp_path) -> None:
     assert info.value.line == 2
 
 
+def test_a_section_beside_vehicle_in_a_vehicle_file_is_an_error_not_ignored(tmp_path) -> None:
+    # camera: meant under vehicle:, written at the top level
+    v = write(tmp_path, "vehicle:\n  name: X\ncamera:\n  width_px: 320\n", "v.yaml")
+    for load in (load_vehicle, lambda _: load_mission(write(tmp_path, "mission: figure_eight\nvehicle: v.yaml\n"))):
+        with pytest.raises(ConfigError) as info:
+            load(v)
+        assert (info.value.path, info.value.line, info.value.field) == (str(v), 3, "camera")
+        assert "a vehicle file holds only 'vehicle:'" in info.value.message
+
+
 def test_models_are_frozen() -> None:
     cfg = PlannerConfig()
     with pytest.raises(Exception):
