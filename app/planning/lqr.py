@@ -18,6 +18,7 @@ Because A, B, Q and R are block diagonal per axis, so is K: ``K[i, 2i:2i+2]`` is
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from enum import Enum
 
@@ -162,9 +163,21 @@ def design_law(mode: LawMode, t_s_s: float, q_diag: tuple[float, ...], r: float)
     A_d, B_d = discretise_zoh(A, B, t_s_s)
     Q = np.diag(q)
     R = r * np.eye(3)
-    K, S, _ = control.dlqr(A_d, B_d, Q, R)
+    try:
+        # (extreme weights also make scipy warn on the way to failing: the error says it)
+        with warnings.catch_warnings(), np.errstate(all="ignore"):
+            warnings.simplefilter("ignore", RuntimeWarning)
+            K, S, _ = control.dlqr(A_d, B_d, Q, R)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+        # weights so far apart that the Riccati equation is too ill-conditioned to solve
+        raise ConfigError(
+            f"planner.lqr: no LQR gain for q_diag {tuple(q_diag)} and r_{mode.value} {r:g} at t_s_s {t_s_s:g}:"
+            " the Riccati solver failed (the weights are too far apart)"
+        ) from None
     K = np.asarray(K, dtype=float)
     S = np.asarray(S, dtype=float)
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(S))):
+        raise ConfigError(f"planner.lqr: the LQR gain for q_diag {tuple(q_diag)} and r_{mode.value} {r:g} is not finite")
     A_cl = A_d - B_d @ K  # eq. 4.5
     axes = np.arange(3)
     block = np.kron(np.eye(3), np.ones((1, 2))).astype(bool)

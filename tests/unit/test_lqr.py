@@ -71,6 +71,31 @@ def test_bad_sample_period_is_a_config_error(t_s: float) -> None:
         discretise_zoh(*double_integrator(), t_s)
 
 
+@pytest.mark.parametrize(
+    "lqr",
+    [
+        LqrConfig(r_goal=1e20),  # the solver's reordering fails
+        LqrConfig(r_escape=1e300),  # no finite solution
+        LqrConfig(q_diag=(1e300,) * 6, r_goal=1e-300, r_escape=1e-300),
+    ],
+)
+def test_weights_the_riccati_solver_cannot_take_are_a_config_error(lqr: LqrConfig) -> None:
+    with pytest.raises(ConfigError, match=r"planner.lqr: no LQR gain for q_diag .* the Riccati solver failed"):
+        design(PlannerConfig(lqr=lqr))
+
+
+def test_check_and_run_refuse_such_weights_before_anything_starts(tmp_path, capsys) -> None:
+    from app.cli import main
+
+    bad = tmp_path / "m.yaml"
+    bad.write_text("mission: obstacle_field\nplanner: {lqr: {r_goal: 1.0e+20}}\n")
+    for argv in (["check", str(bad)], ["run", str(bad), "--log", str(tmp_path / "run")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"depthpilot: {bad}") and "the Riccati solver failed" in err[0]
+    assert not (tmp_path / "run").exists()
+
+
 def test_law_lookup_by_mode() -> None:
     d = design(PlannerConfig())
     assert d.law(LawMode.GOAL) is d.goal and d.law(LawMode.ESCAPE) is d.escape
