@@ -634,11 +634,15 @@ class GateSpec(_Model):
     posts: StrictBool = True
 
 
+# the most obstacles a random field places (by count, or density times its region)
+MAX_FIELD_COUNT = 10000
+
+
 class RandomFieldSpec(_Model):
     """A seeded random obstacle field."""
 
     seed: Annotated[int, Strict(), Field(ge=0)] = 0
-    count: Annotated[int, Strict(), Field(ge=0, le=10000)] | None = None
+    count: Annotated[int, Strict(), Field(ge=0, le=MAX_FIELD_COUNT)] | None = None
     density_per_m2: NonNegFloat | None = None
     kinds: tuple[Literal["box", "cylinder"], ...] = ("cylinder",)
     radius_range_m: tuple[PosFloat, PosFloat] = (0.2, 0.5)
@@ -657,6 +661,14 @@ class RandomFieldSpec(_Model):
                 raise ValueError(f"{name}: max must be >= min")
         if any(b <= a for a, b in zip(self.region_min_W_m, self.region_max_W_m)):
             raise ValueError("region_max_W_m: must be > region_min_W_m in x and y")
+        if self.density_per_m2 is not None:
+            area = (self.region_max_W_m[0] - self.region_min_W_m[0]) * (self.region_max_W_m[1] - self.region_min_W_m[1])
+            n = self.density_per_m2 * area
+            if not n <= MAX_FIELD_COUNT:
+                raise ValueError(
+                    f"density_per_m2: {self.density_per_m2:g} over the region's {area:g} m^2 makes {n:,.0f} obstacles;"
+                    f" a field holds at most {MAX_FIELD_COUNT:,}"
+                )
         return self
 
 

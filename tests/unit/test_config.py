@@ -86,6 +86,13 @@ def test_camera_default_is_a_90_degree_640x360_stream() -> None:
         ("mission: square_gates\ngates:\n  - center_W_m: [500, 0, 1.5]\n", 3, "gates[0].center_W_m", "reaches x = 500 m, outside the geofence"),
         ("mission: figure_eight\nworld:\n  bounds_min_W_m: [5, 0, 0]\n  bounds_max_W_m: [1, 9, 9]\n", 4, "world.bounds_max_W_m", "must be > bounds_min_W_m"),
         ("mission: obstacle_field\nworld:\n  random_fields:\n    - {count: 5, seed: -1}\n", 4, "world.random_fields[0].seed", "greater than or equal"),
+        # a density no field can be placed at (it would take hours), as for count
+        (
+            "mission: obstacle_field\nworld:\n  random_fields:\n    - {density_per_m2: 1.0e+9}\n",
+            4,
+            "world.random_fields[0].density_per_m2",
+            "1e+09 over the region's 140 m^2 makes 140,000,000,000 obstacles; a field holds at most 10,000",
+        ),
         ("mission: figure_eight\nplanner: {kind: apf}\n", 2, "planner", "kind apf applies to obstacle_field missions"),
         ("mission: obstacle_field\nplanner:\n  escape:\n    turn_aim_deg: [30, 15]\n", 4, "planner.escape.turn_aim_deg", "the angles must increase"),
         ("mission: obstacle_field\nplanner:\n  escape:\n    turn_aim_deg: [0, 15]\n", 4, "planner.escape.turn_aim_deg[0]", "greater than 0"),
