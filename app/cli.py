@@ -128,10 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--mavlink", metavar="URL", default=None,
                    help="udpout://HOST:PORT or udpin://HOST:PORT (default udpout://127.0.0.1:14540;"
                    " camera mode: udpin://0.0.0.0:14550)")
-    s.add_argument("--depth", metavar="URL", default="tcp://127.0.0.1:5600", help="ZMQ PUB address of depth frames")
+    s.add_argument("--depth", metavar="URL", default=None, help="ZMQ PUB address of depth frames (default tcp://127.0.0.1:5600)")
     s.add_argument("--no-camera", action="store_true", help="no depth camera")
     s.add_argument("--status", metavar="FILE.json", help="write the run's status (collisions, clearance) here")
-    s.add_argument("--boot-delay", type=float, default=4.5, metavar="S", help="arming rejected this long after boot")
+    s.add_argument("--boot-delay", type=float, default=None, metavar="S", help="arming rejected this long after boot (default 4.5)")
     s.add_argument("--param", action="append", metavar="NAME=VALUE", help="PX4 parameter at boot (repeatable)")
     s.add_argument("--fault", action="append", metavar="SPEC",
                    help="loss=F, latency=S, cut=AT:DUR, arming-denied, gps-loss=AT:DUR (repeatable)")

@@ -58,6 +58,9 @@ from app.sim.world import ClearanceTracker, World
 __all__ = ["SimOptions", "SimServer", "run_sim", "run_camera_only", "READY_PREFIX"]
 
 READY_PREFIX = "depthpilot-sim ready "
+DEFAULT_DEPTH_URL = "tcp://127.0.0.1:5600"
+# arming is rejected this long after boot, as PX4 v1.16 SITL does for about 4-5 s
+DEFAULT_BOOT_DELAY_S = 4.5
 _T = np.diag([1.0, -1.0, -1.0])
 # a pose stream not heard from for this long is asked for again, seconds
 POSE_STALE_S = 0.25
@@ -95,14 +98,14 @@ class SimOptions:
     """
 
     mavlink_url: str = "udpout://127.0.0.1:14540"
-    depth_url: str | None = "tcp://127.0.0.1:5600"
+    depth_url: str | None = DEFAULT_DEPTH_URL
     world: WorldConfig = WorldConfig()
     vehicle: VehicleConfig = VehicleConfig()
     p0_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw0_rad: float = 0.0
     params: dict[str, float] = field(default_factory=dict)
     faults: FaultConfig = FaultConfig()
-    boot_delay_s: float = 4.5
+    boot_delay_s: float = DEFAULT_BOOT_DELAY_S
     status_path: Path | None = None
     depth_encoding: Literal["32FC1", "16UC1"] = "32FC1"
     seed: int = 0
@@ -474,19 +477,21 @@ def options_from_args(args: Any) -> SimOptions:
         try:
             if not sep:
                 raise ValueError
-            params[name.strip()] = float(value)
+            number = float(value)
         except ValueError:
             raise UsageError(f"--param {item!r}: expected NAME=VALUE") from None
-    depth = None if getattr(args, "no_camera", False) else args.depth
-    check_boot_delay(args.boot_delay)
+        if name.strip() in params:
+            raise UsageError(f"--param {name.strip()}: given twice ({params[name.strip()]:g}, then {number:g})")
+        params[name.strip()] = number
+    if getattr(args, "no_camera", False) and args.depth is not None:
+        raise UsageError("--depth with --no-camera: there is no camera to publish its frames")
+    depth = None if getattr(args, "no_camera", False) else (args.depth or DEFAULT_DEPTH_URL)
+    boot_delay_s = DEFAULT_BOOT_DELAY_S if args.boot_delay is None else args.boot_delay
+    check_boot_delay(boot_delay_s)
     if args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     if args.status:
-        parent = Path(args.status).parent
-        if not parent.is_dir():
-            raise UsageError(f"--status {args.status}: {parent} is not a directory")
-        if Path(args.status).is_dir():
-            raise UsageError(f"--status {args.status}: is a directory, not a file")
+        _check_status_path(Path(args.status))
     return SimOptions(
         mavlink_url=args.mavlink or "udpout://127.0.0.1:14540",
         depth_url=depth,
@@ -495,7 +500,7 @@ def options_from_args(args: Any) -> SimOptions:
         p0_W=p0,
         params=params,
         faults=faults,
-        boot_delay_s=args.boot_delay,
+        boot_delay_s=boot_delay_s,
         status_path=Path(args.status) if args.status else None,
         seed=args.seed,
         world_start_W=start_W,
@@ -503,16 +508,45 @@ def options_from_args(args: Any) -> SimOptions:
     )
 
 
+def _check_status_path(path: Path) -> None:
+    """UsageError unless ``path`` can take the status: in a directory, and new or an earlier status."""
+    if not path.parent.is_dir():
+        raise UsageError(f"--status {path}: {path.parent} is not a directory")
+    if path.is_dir():
+        raise UsageError(f"--status {path}: is a directory, not a file")
+    if path.exists():
+        # an earlier run's status is replaced; anything else is not the simulator's to overwrite
+        try:
+            earlier = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError):
+            earlier = None
+        if not (isinstance(earlier, dict) and "running" in earlier and "min_clearance_m" in earlier):
+            raise UsageError(f"--status {path}: exists and is not a simulator status; give a new file")
+
+
 def sim_command(args: Any) -> int:
     """What ``depthpilot sim`` does: the full simulator, or ``camera`` only."""
     if getattr(args, "sim_mode", None) == "camera":
         if args.world is None:
             raise UsageError("depthpilot sim camera: --world FILE is required")
+        given = {
+            "--param": args.param,
+            "--fault": args.fault,
+            "--faults": args.faults,
+            "--boot-delay": args.boot_delay is not None,
+            "--no-camera": args.no_camera,
+        }
+        unused = [flag for flag, value in given.items() if value]
+        if unused:
+            raise UsageError(
+                f"depthpilot sim camera: {', '.join(unused)} {'applies' if len(unused) == 1 else 'apply'} to the full simulator only"
+                " (the camera follows a real autopilot)"
+            )
         opts = options_from_args(args)
         return run_camera_only(
             args.mavlink or "udpin://0.0.0.0:14550",
             opts.world,
-            args.depth,
+            args.depth or DEFAULT_DEPTH_URL,
             vehicle=opts.vehicle,
             status_path=opts.status_path,
             seed=args.seed,

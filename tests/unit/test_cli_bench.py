@@ -240,8 +240,39 @@ def test_a_run_directory_holding_other_files_is_refused_and_left_as_it_was(tmp_p
         (["--boot-delay", "inf"], "--boot-delay must be 0 to 600 s"),
         (["--mavlink", "udpout://127.0.0.1:0"], "port 0 is no port"),
         (["--status", "/nonexistent-dir/s.json"], "is not a directory"),
+        (["--param", "MPC_XY_P=1", "--param", "MPC_XY_P=2"], "--param MPC_XY_P: given twice (1, then 2)"),
+        (["--depth", "tcp://127.0.0.1:5601"], "--depth with --no-camera: there is no camera"),
     ],
 )
 def test_bad_sim_options_are_one_line(extra: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "--no-camera", *extra]) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "extra, flags",
+    [
+        (["--param", "MPC_XY_P=1"], "--param applies"),
+        (["--fault", "loss=0.5", "--boot-delay", "3"], "--fault, --boot-delay apply"),
+        (["--no-camera"], "--no-camera applies"),
+    ],
+)
+def test_the_camera_alone_refuses_what_only_the_full_simulator_does(extra, flags, capsys) -> None:
+    assert main(["sim", "camera", "--world", "missions/obstacle_field.yaml", *extra]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"depthpilot: depthpilot sim camera: {flags} to the full simulator only (the camera follows a real autopilot)"
+    )
+
+
+def test_sim_status_replaces_an_earlier_status_but_no_other_file(tmp_path, capsys) -> None:
+    from app.sim.server import _check_status_path
+
+    other = tmp_path / "notes.json"
+    other.write_text("my notes\n")
+    assert main(["sim", "--no-camera", "--status", str(other)]) == 2
+    assert "exists and is not a simulator status; give a new file" in capsys.readouterr().err
+    assert other.read_text() == "my notes\n"
+    earlier = tmp_path / "status.json"
+    earlier.write_text('{"running": false, "min_clearance_m": 0.4, "collisions": 0}')
+    _check_status_path(earlier)  # (the simulator's own: replaced)
+    _check_status_path(tmp_path / "new.json")
