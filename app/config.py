@@ -1187,6 +1187,10 @@ def load_world(path: str | Path) -> WorldConfig:
     data, lines = load_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError("a world file must be a mapping of keys", str(path), 1)
+    for kind in ("mission", "vehicle"):
+        if kind in data:
+            raise ConfigError(f"a {kind} file, not a world file (a world file holds obstacles, random_fields and bounds)",
+                              str(path), lines.lines.get((kind,)), kind)
     return _validate(WorldConfig, data, lines)
 
 

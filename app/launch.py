@@ -327,6 +327,8 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     if args.log_dir is not None and not args.log_dir.strip():
         raise UsageError("--log: the run directory's name is empty")
     if args.depth is not None:
+        if cfg.mission == "figure_eight":
+            raise UsageError("--depth: the figure_eight mission flies without depth")
         check_depth_source(args.depth, record=args.record)
     if args.connect is not None:
         try:

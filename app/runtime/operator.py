@@ -558,7 +558,10 @@ def operator_command(args: Any) -> int:
     """
     from app.runtime.keys import load_client_keys
 
-    keys = load_client_keys(args.keys, args.operator) if args.keys else None
+    try:
+        keys = load_client_keys(args.keys, args.operator) if args.keys else None
+    except OperatorError as err:
+        raise UsageError(f"--keys {args.keys}: {err}") from None  # bad input, exit 2 as run's --keys
     client = ControlClient(args.control, timeout_s=args.timeout, keys=keys)
     fields: dict[str, Any] = {}
     if args.command == "abort" and args.policy is not None:

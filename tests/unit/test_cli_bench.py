@@ -211,6 +211,8 @@ def test_an_obstacle_mission_on_a_vehicle_without_a_depth_source_is_refused_befo
         (["--boot-delay", "-5"], "--boot-delay must be 0 to 600 s"),
         (["--connect", "udpin://0.0.0.0:14540", "--boot-delay", "3"], "--boot-delay applies to the built-in simulator only"),
         (["--keys", "/nonexistent-keys"], "--keys /nonexistent-keys: CURVE key file /nonexistent-keys/server.key_secret not found"),
+        (["--depth", "tcp://127.0.0.1:5600"], "--depth: the figure_eight mission flies without depth"),
+        (["--world", "missions/obstacle_field.yaml"], "mission: a mission file, not a world file"),
     ],
 )
 def test_bad_run_options_are_refused_before_the_simulator_starts(extra: list[str], message: str, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:

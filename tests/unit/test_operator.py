@@ -218,6 +218,13 @@ def test_cli_prints_one_line_and_exits_nonzero_without_a_server(capsys: pytest.C
         assert err == [f"depthpilot: nothing is listening on tcp://127.0.0.1:{port} (is `depthpilot run` running?)"]
 
 
+def test_an_operator_command_with_keys_that_are_not_there_is_bad_input(tmp_path, capsys) -> None:
+    # exit 2 (bad input), as run --keys; no server is asked
+    assert main(["arm", "--keys", str(tmp_path / "none"), "--control", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"depthpilot: --keys {tmp_path / 'none'}: CURVE key file ") and "not found" in err[0]
+
+
 def _free_tcp_port() -> int:
     import socket
 
