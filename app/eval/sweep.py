@@ -545,9 +545,12 @@ def _map_process(specs: Sequence[RunSpec], workers: int) -> Iterator[dict[str, A
 
 def _check_scheduler(address: str) -> None:
     """UsageError unless ``address`` names a scheduler's host and port (a failed connect costs 20 s)."""
-    from distributed.comm.addressing import get_address_host_port
+    from distributed.comm.addressing import get_address_host_port, parse_address
 
     try:
+        scheme, _ = parse_address(address)
+        if scheme not in ("tcp", "tls"):
+            return  # (inproc://, ucx://: addresses of their own form)
         host, _ = get_address_host_port(address)
     except ValueError as err:
         raise UsageError(f"--scheduler {address}: not a Dask scheduler address, such as tcp://HOST:8786 ({err})") from None
