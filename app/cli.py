@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seeds", required=True, metavar="A:B", help="run seeds A..B-1 (each varies world and noise)")
     w.add_argument("--planner", default="hybrid,apf", metavar="NAMES",
                    help="comma-separated: hybrid, apf, thesis (hybrid with the thesis's escape search)")
-    w.add_argument("--workers", type=int, default=None, metavar="N", help="parallel runs (default: CPU count)")
+    w.add_argument("--workers", type=int, default=None, metavar="N", help="parallel runs (default: the CPUs this process may use; at most 8 a CPU)")
     w.add_argument("--executor", choices=["process", "dask"], default="process",
                    help="process: local process pool (default); dask: Dask distributed (pip install 'depthpilot[dask]')")
     w.add_argument("--scheduler", metavar="ADDRESS", default=None,
@@ -238,6 +238,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "plot":
         from app.flightlog.plot import plot_run
 
+        if args.out is not None and not args.out.strip():
+            raise UsageError("--out: the directory's name is empty")
         for path in plot_run(args.run_dir, args.out):
             print(path)
         return 0

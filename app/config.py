@@ -664,7 +664,7 @@ class RandomFieldSpec(_Model):
         if self.density_per_m2 is not None:
             area = (self.region_max_W_m[0] - self.region_min_W_m[0]) * (self.region_max_W_m[1] - self.region_min_W_m[1])
             n = self.density_per_m2 * area
-            if not n <= MAX_FIELD_COUNT:
+            if not (math.isfinite(n) and round(n) <= MAX_FIELD_COUNT):  # (rounded, as the field is placed)
                 raise ValueError(
                     f"density_per_m2: {self.density_per_m2:g} over the region's {area:g} m^2 makes {n:,.0f} obstacles;"
                     f" a field holds at most {MAX_FIELD_COUNT:,}"

@@ -29,7 +29,7 @@ from typing import Any, Callable, Iterator, TextIO
 from app.config import load_mission, load_world
 from app.errors import ConfigError, DepthpilotError, FlightLogError, OperatorError, UsageError, VehicleError
 from app.runtime.realtime import DEFAULT_PRIORITY
-from app.signals import raise_interrupt, sigterm_as_interrupt
+from app.signals import sigterm_as_interrupt, sigterm_cancels, sigterm_ignored
 
 __all__ = ["RunArgs", "run_command", "SimProcess", "free_port", "planner_placement"]
 
@@ -327,8 +327,6 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
     if args.log_dir is not None and not args.log_dir.strip():
         raise UsageError("--log: the run directory's name is empty")
     if args.depth is not None:
-        if cfg.mission == "figure_eight":
-            raise UsageError("--depth: the figure_eight mission flies without depth")
         check_depth_source(args.depth, record=args.record)
     if args.connect is not None:
         try:
@@ -397,40 +395,57 @@ def _fly_and_report(
 
         async def fly() -> Any:
             # in flight SIGTERM is Ctrl-C: the flight is cancelled and the supervisor
-            # makes its safe stop (asyncio cancels the main task so on SIGINT)
+            # makes its safe stop (asyncio cancels the main task so on SIGINT); a
+            # second one, or one as the flight ends, is KeyboardInterrupt
             main = asyncio.current_task()
             assert main is not None
-            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):  # (not the main thread)
-                asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, main.cancel)
-            try:
-                async with control:
-                    progress(
-                        f"operator control on {control.endpoint}"
-                        f" ({'CURVE' if control.curve else 'loopback'}; abort policy {operator_cfg.abort_policy.value})"
-                    )
-                    return await serve_during(control, supervisor.run())
-            finally:
-                await vehicle.close()
+            with sigterm_cancels(main):
+                try:
+                    async with control:
+                        progress(
+                            f"operator control on {control.endpoint}"
+                            f" ({'CURVE' if control.curve else 'loopback'}; abort policy {operator_cfg.abort_policy.value})"
+                        )
+                        return await serve_during(control, supervisor.run())
+                finally:
+                    await vehicle.close()
 
         # everything is built: keep the startup heap out of the collector's passes
         heap = freeze_heap()
         with CollectorWatch() as collector:
-            report = asyncio.run(fly())
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, raise_interrupt)  # (the closed loop left it at the default)
+            try:
+                report = asyncio.run(fly())
+            except asyncio.CancelledError:
+                # a SIGTERM's cancel that landed past the supervisor's own handling (in
+                # its clean-up): the run was interrupted, as by a second Ctrl-C
+                raise KeyboardInterrupt from None
         flown = True
         if recorder is not None:
             recorder.close()
     finally:
-        if sim is not None:
-            sim_status = sim.stop()
-        flight_log.close()
-        # failed before the first record (the simulator, the control socket), or the
-        # autopilot never heard (the link; the safe stop's event is all the log holds):
-        # nothing was flown, and the same --log may be given again
-        unflown = (not flown and flight_log.records == 0) or (flown and not supervisor.link_up)
-        if unflown:
-            _remove_unflown(run_dir)
+        # the clean-up runs to its end whatever is sent meanwhile (it is bounded:
+        # the simulator gets 5 s): a SIGTERM here would leave the simulator running
+        with sigterm_ignored():
+            try:
+                if sim is not None:
+                    sim_status = sim.stop()
+            finally:
+                flight_log.close()
+            # failed before the first record (the simulator, the control socket), or the
+            # autopilot never heard (the link; the safe stop's event is all the log holds):
+            # nothing was flown, and the same --log may be given again
+            unflown = (not flown and flight_log.records == 0) or (flown and not supervisor.link_up)
+            if unflown:
+                _remove_unflown(run_dir)
+    with sigterm_ignored():  # (nor is the result cut off)
+        return _report(args, cfg, report, sim_status, run_dir, unflown, supervisor, heap, collector, say, out)
+
+
+def _report(
+    args: RunArgs, cfg: Any, report: Any, sim_status: dict[str, Any] | None, run_dir: Path, unflown: bool,
+    supervisor: Any, heap: Any, collector: Any, say: TextIO, out: TextIO,
+) -> int:
+    """Write result.json (unless nothing was flown) and print the result; the exit code."""
     result = _result_json(cfg, report, sim_status, None if unflown else run_dir)
     result["planner_in"] = supervisor.step_in
     if supervisor.step_ms:
@@ -447,8 +462,11 @@ def _fly_and_report(
     # the cycle collector's passes in the run, after the startup heap was frozen
     result["collector"] = {"frozen_objects": heap.frozen_objects, "freeze_ms": round(heap.collect_ms, 1), **collector.summary()}
     if not unflown:
-        (run_dir / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+        tmp = run_dir / "result.json.tmp"
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        os.replace(tmp, run_dir / "result.json")
     if not args.json:
-        progress(f"outcome: {result['outcome']}" + ("  (nothing flown, no run directory kept)" if unflown else f"  ({run_dir})"))
+        where = "  (nothing flown, no run directory kept)" if unflown else f"  ({run_dir})"
+        print(f"outcome: {result['outcome']}{where}", file=say, flush=True)
     print(json.dumps(result), file=out, flush=True)
     return 0 if result["outcome"] == "success" else 1

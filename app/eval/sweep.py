@@ -30,6 +30,7 @@ import json
 import math
 import multiprocessing
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -691,14 +692,15 @@ def run_sweep(
     cpus = usable_cpus()
     if scheduler is None and workers > MAX_WORKERS_PER_CPU * cpus:
         raise UsageError(f"--workers: {workers} is more than {MAX_WORKERS_PER_CPU} a CPU ({cpus} here); each is a process of its own")
-    runs = spec.runs()  # every varied mission is valid before --out is touched
     from app.eval.plots import PLOT_FILES
 
     out = Path(out_dir)
     held = [name for name in OUTPUT_FILES if (out / name).exists()]
     if held and not overwrite:
         raise UsageError(f"--out {out}: holds an earlier sweep ({', '.join(held)}); give another directory, or --overwrite to replace it")
-    made = not out.exists()
+    runs = spec.runs()  # every varied mission is valid before --out is touched
+    # the directories this sweep makes (removed again if it flies nothing)
+    made = [d for d in (out, *out.parents) if not d.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -706,8 +708,9 @@ def run_sweep(
     jsonl = out / "runs.jsonl"
     existed = jsonl.exists()
     try:
-        # before any run: a directory that cannot take the records costs no flights
-        # (appending writes nothing to an earlier sweep's records)
+        # before any run: a directory that cannot take the records, or have an earlier
+        # sweep's files replaced, costs no flights (appending writes nothing to them)
+        tempfile.TemporaryFile(dir=out).close()
         with jsonl.open("a"):
             pass
     except OSError as err:
@@ -725,8 +728,9 @@ def run_sweep(
         results = _map_process(runs, workers) if executor == "process" else _map_dask(runs, workers, scheduler)
         for rec in results:
             if f is None:
-                for name in (*OUTPUT_FILES, *PLOT_FILES):
-                    (out / name).unlink(missing_ok=True)
+                if held:  # (--overwrite: the earlier sweep's plots go with its records)
+                    for name in (*OUTPUT_FILES, *PLOT_FILES):
+                        (out / name).unlink(missing_ok=True)
                 f = jsonl.open("w")
             records.append(rec)
             f.write(json.dumps(rec) + "\n")
@@ -735,9 +739,10 @@ def run_sweep(
     finally:
         if f is not None:
             f.close()
-        elif made:
-            with contextlib.suppress(OSError):
-                out.rmdir()  # (only when still empty)
+        else:
+            for d in made:
+                with contextlib.suppress(OSError):
+                    d.rmdir()  # (only when still empty)
     records.sort(key=lambda r: (r["density_scale"], r["v_max_m_s"], spec.planners.index(r["planner"]), r["seed"]))
     jsonl.write_text("".join(json.dumps(r) + "\n" for r in records))
     summary = summarize(records)

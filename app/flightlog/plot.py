@@ -178,7 +178,7 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Pat
         Not a run directory, malformed log, or nothing flown to plot.
     """
     if out_dir is not None and not str(out_dir).strip():
-        raise FlightLogError("--out: the directory's name is empty")
+        raise FlightLogError("the output directory's name is empty")
     import matplotlib
 
     matplotlib.use("Agg")

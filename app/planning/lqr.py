@@ -168,7 +168,7 @@ def design_law(mode: LawMode, t_s_s: float, q_diag: tuple[float, ...], r: float)
         with warnings.catch_warnings(), np.errstate(all="ignore"):
             warnings.simplefilter("ignore", RuntimeWarning)
             K, S, _ = control.dlqr(A_d, B_d, Q, R)
-    except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+    except (ValueError, ArithmeticError):  # (numpy's LinAlgError is a ValueError)
         # weights so far apart that the Riccati equation is too ill-conditioned to solve
         raise ConfigError(
             f"planner.lqr: no LQR gain for q_diag {tuple(q_diag)} and r_{mode.value} {r:g} at t_s_s {t_s_s:g}:"

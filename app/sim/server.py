@@ -483,9 +483,11 @@ def options_from_args(args: Any) -> SimOptions:
         if name.strip() in params:
             raise UsageError(f"--param {name.strip()}: given twice ({params[name.strip()]:g}, then {number:g})")
         params[name.strip()] = number
+    if args.depth is not None and not args.depth.strip():
+        raise UsageError("--depth: the address is empty")
     if getattr(args, "no_camera", False) and args.depth is not None:
         raise UsageError("--depth with --no-camera: there is no camera to publish its frames")
-    depth = None if getattr(args, "no_camera", False) else (args.depth or DEFAULT_DEPTH_URL)
+    depth = None if getattr(args, "no_camera", False) else (DEFAULT_DEPTH_URL if args.depth is None else args.depth)
     boot_delay_s = DEFAULT_BOOT_DELAY_S if args.boot_delay is None else args.boot_delay
     check_boot_delay(boot_delay_s)
     if args.seed < 0:
@@ -508,16 +510,24 @@ def options_from_args(args: Any) -> SimOptions:
     )
 
 
+_STATUS_MAX_BYTES = 1 << 20  # a status is a few kB
+
+
 def _check_status_path(path: Path) -> None:
     """UsageError unless ``path`` can take the status: in a directory, and new or an earlier status."""
     if not path.parent.is_dir():
         raise UsageError(f"--status {path}: {path.parent} is not a directory")
     if path.is_dir():
         raise UsageError(f"--status {path}: is a directory, not a file")
-    if path.exists():
+    if path.exists() or path.is_symlink():
+        # the status is written beside it and renamed over it: a device or a pipe
+        # (/dev/null) would be replaced by a file
+        if path.is_symlink() or not path.is_file():
+            raise UsageError(f"--status {path}: exists and is not a regular file; give a new file")
         # an earlier run's status is replaced; anything else is not the simulator's to overwrite
         try:
-            earlier = json.loads(path.read_text())
+            with path.open("rb") as f:
+                earlier = json.loads(f.read(_STATUS_MAX_BYTES + 1)) if path.stat().st_size <= _STATUS_MAX_BYTES else None
         except (OSError, UnicodeDecodeError, ValueError):
             earlier = None
         if not (isinstance(earlier, dict) and "running" in earlier and "min_clearance_m" in earlier):
@@ -543,10 +553,11 @@ def sim_command(args: Any) -> int:
                 " (the camera follows a real autopilot)"
             )
         opts = options_from_args(args)
+        assert opts.depth_url is not None  # (no --no-camera here)
         return run_camera_only(
             args.mavlink or "udpin://0.0.0.0:14550",
             opts.world,
-            args.depth or DEFAULT_DEPTH_URL,
+            opts.depth_url,
             vehicle=opts.vehicle,
             status_path=opts.status_path,
             seed=args.seed,

@@ -159,6 +159,46 @@ def test_sigterm_in_flight_lands_and_stops_the_simulator_as_ctrl_c_does(tmp_path
     assert json.loads((run_dir / "result.json").read_text())["outcome"] == "aborted"
 
 
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads the process table from /proc")
+def test_a_second_sigterm_interrupts_the_safe_stop_as_a_second_ctrl_c_does(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "run", str(ROOT / "missions" / "figure_eight.yaml"), "--json",
+         "--boot-delay", "1", "--log", str(run_dir)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+    )
+    try:
+        deadline = time.monotonic() + 120.0
+        log = run_dir / "log.jsonl"
+        while time.monotonic() < deadline and proc.poll() is None:
+            if log.exists() and '"armed":true' in log.read_text():
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None and _simulators_of(run_dir), "the run did not get into the air"
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(0.5)  # (the safe stop's landing takes seconds)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+        deadline = time.monotonic() + 15.0
+        while _simulators_of(run_dir) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        left = _simulators_of(run_dir)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for pid in _simulators_of(run_dir):
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"the simulator {left} still runs after the run ended"
+    assert proc.returncode == 130 and err.strip().splitlines()[-1] == "depthpilot: interrupted", err[-2000:]
+    assert "Traceback" not in err and out == ""
+    # the log is whole, every line a record
+    assert all(json.loads(line)["type"] for line in (run_dir / "log.jsonl").read_text().splitlines())
+
+
 def test_a_run_that_never_hears_the_autopilot_keeps_no_run_directory(tmp_path: Path) -> None:
     # nothing answers on the port: the link times out (20 s), nothing is flown, and
     # the same --log can be given again

@@ -211,7 +211,6 @@ def test_an_obstacle_mission_on_a_vehicle_without_a_depth_source_is_refused_befo
         (["--boot-delay", "-5"], "--boot-delay must be 0 to 600 s"),
         (["--connect", "udpin://0.0.0.0:14540", "--boot-delay", "3"], "--boot-delay applies to the built-in simulator only"),
         (["--keys", "/nonexistent-keys"], "--keys /nonexistent-keys: CURVE key file /nonexistent-keys/server.key_secret not found"),
-        (["--depth", "tcp://127.0.0.1:5600"], "--depth: the figure_eight mission flies without depth"),
         (["--world", "missions/obstacle_field.yaml"], "mission: a mission file, not a world file"),
     ],
 )
@@ -244,6 +243,9 @@ def test_a_run_directory_holding_other_files_is_refused_and_left_as_it_was(tmp_p
         (["--status", "/nonexistent-dir/s.json"], "is not a directory"),
         (["--param", "MPC_XY_P=1", "--param", "MPC_XY_P=2"], "--param MPC_XY_P: given twice (1, then 2)"),
         (["--depth", "tcp://127.0.0.1:5601"], "--depth with --no-camera: there is no camera"),
+        (["--depth", ""], "--depth: the address is empty"),
+        # the status is renamed over its path: never over a device
+        (["--status", "/dev/null"], "--status /dev/null: exists and is not a regular file"),
     ],
 )
 def test_bad_sim_options_are_one_line(extra: list[str], message: str, capsys: pytest.CaptureFixture[str]) -> None:

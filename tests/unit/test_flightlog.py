@@ -110,7 +110,7 @@ def test_plot_command_prints_the_files_and_fails_cleanly_on_a_missing_run(tmp_pa
     err = capsys.readouterr().err
     assert err.startswith("depthpilot: ") and "no such run directory" in err and "Traceback" not in err
     # an empty --out (an unset shell variable) is not the current directory
-    assert main(["plot", str(tmp_path / "run"), "--out", ""]) == 1
+    assert main(["plot", str(tmp_path / "run"), "--out", ""]) == 2
     assert capsys.readouterr().err.strip() == "depthpilot: --out: the directory's name is empty"
 
 

@@ -400,6 +400,25 @@ def test_a_sweep_that_flies_nothing_touches_no_earlier_sweep_and_makes_no_direct
     assert not (tmp_path / "new").exists()
 
 
+def test_the_directories_a_sweep_made_go_again_when_it_flies_nothing(tiny, tmp_path, monkeypatch) -> None:
+    import app.eval.sweep as sweep_module
+
+    def unreachable(specs, workers):
+        raise UsageError("the executor is gone")
+        yield  # (a generator, as the executors are)
+
+    monkeypatch.setattr(sweep_module, "_map_process", unreachable)
+    spec = _spec(tiny, seeds=range(1), planners=("hybrid",))
+    with pytest.raises(UsageError, match="the executor is gone"):
+        run_sweep(spec, tmp_path / "a" / "b", workers=2)
+    assert list(tmp_path.iterdir()) == []
+    # one that was there stays, empty or not
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(UsageError, match="the executor is gone"):
+        run_sweep(spec, tmp_path / "kept" / "c", workers=2)
+    assert [p.name for p in tmp_path.iterdir()] == ["kept"] and not any((tmp_path / "kept").iterdir())
+
+
 def test_an_empty_output_name_and_a_worker_count_no_machine_runs_are_refused(tiny, tmp_path, monkeypatch) -> None:
     spec = _spec(tiny, seeds=range(1), planners=("hybrid",))
     monkeypatch.chdir(tmp_path)
