@@ -118,18 +118,19 @@ def _simulators_of(run_dir: Path) -> list[int]:
     return out
 
 
-@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads the process table from /proc")
-def test_sigterm_in_flight_lands_and_stops_the_simulator_as_ctrl_c_does(tmp_path: Path) -> None:
+def _sigterms_in_the_air(run_dir: Path, gaps_s: tuple[float, ...]) -> tuple[subprocess.Popen[str], str, str, list[int]]:
+    """Fly the figure eight; once armed, SIGTERM it after each of ``gaps_s``.
+
+    (the process, its stdout, its stderr, the simulators still running 15 s after it ended)
+    """
     import signal
     import time
 
-    run_dir = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "app", "run", str(ROOT / "missions" / "figure_eight.yaml"), "--json",
          "--boot-delay", "1", "--log", str(run_dir)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
     )
-    sims: list[int] = []
     try:
         # in the air: the log holds telemetry with the vehicle armed
         deadline = time.monotonic() + 120.0
@@ -138,20 +139,27 @@ def test_sigterm_in_flight_lands_and_stops_the_simulator_as_ctrl_c_does(tmp_path
             if log.exists() and '"armed":true' in log.read_text():
                 break
             time.sleep(0.2)
-        sims = _simulators_of(run_dir)
-        assert proc.poll() is None and sims, "the run did not get into the air"
-        proc.send_signal(signal.SIGTERM)
+        assert proc.poll() is None and _simulators_of(run_dir), "the run did not get into the air"
+        for gap_s in gaps_s:
+            time.sleep(gap_s)
+            proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=120)
         deadline = time.monotonic() + 15.0
         while _simulators_of(run_dir) and time.monotonic() < deadline:
             time.sleep(0.2)
-        left = _simulators_of(run_dir)
+        return proc, out, err, _simulators_of(run_dir)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
         for pid in _simulators_of(run_dir):
             os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads the process table from /proc")
+def test_sigterm_in_flight_lands_and_stops_the_simulator_as_ctrl_c_does(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    proc, out, err, left = _sigterms_in_the_air(run_dir, (0.0,))
     assert not left, f"the simulator {left} still runs after the run ended"
     result = json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
     assert proc.returncode == 1 and result["outcome"] == "aborted" and result["error"] == "interrupted", err[-2000:]
@@ -161,37 +169,9 @@ def test_sigterm_in_flight_lands_and_stops_the_simulator_as_ctrl_c_does(tmp_path
 
 @pytest.mark.skipif(not Path("/proc/self/cmdline").exists(), reason="reads the process table from /proc")
 def test_a_second_sigterm_interrupts_the_safe_stop_as_a_second_ctrl_c_does(tmp_path: Path) -> None:
-    import signal
-    import time
-
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app", "run", str(ROOT / "missions" / "figure_eight.yaml"), "--json",
-         "--boot-delay", "1", "--log", str(run_dir)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
-    )
-    try:
-        deadline = time.monotonic() + 120.0
-        log = run_dir / "log.jsonl"
-        while time.monotonic() < deadline and proc.poll() is None:
-            if log.exists() and '"armed":true' in log.read_text():
-                break
-            time.sleep(0.2)
-        assert proc.poll() is None and _simulators_of(run_dir), "the run did not get into the air"
-        proc.send_signal(signal.SIGTERM)
-        time.sleep(0.5)  # (the safe stop's landing takes seconds)
-        proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=120)
-        deadline = time.monotonic() + 15.0
-        while _simulators_of(run_dir) and time.monotonic() < deadline:
-            time.sleep(0.2)
-        left = _simulators_of(run_dir)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        for pid in _simulators_of(run_dir):
-            os.kill(pid, signal.SIGKILL)
+    # the second half a second into the safe stop (its landing takes seconds)
+    proc, out, err, left = _sigterms_in_the_air(run_dir, (0.0, 0.5))
     assert not left, f"the simulator {left} still runs after the run ended"
     assert proc.returncode == 130 and err.strip().splitlines()[-1] == "depthpilot: interrupted", err[-2000:]
     assert "Traceback" not in err and out == ""
