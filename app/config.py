@@ -1214,12 +1214,9 @@ def check_file(path: str | Path) -> str:
     data, _ = load_yaml(path)
     if isinstance(data, dict) and "mission" in data:
         m = load_mission(path)
-        from app.planning.lqr import design
+        from app.planning.lqr import check_design
 
-        try:
-            design(m.planner)  # weights the Riccati solver cannot take fail here, not in flight
-        except ConfigError as err:
-            raise ConfigError(err.message, str(path), err.line, err.field) from None
+        check_design(m.planner, path)
         start = goal = None
         if isinstance(m, ObstacleFieldMission):
             start = m.start_W_m

@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, TextIO
 
 from app.config import load_mission, load_world
-from app.errors import ConfigError, DepthpilotError, FlightLogError, OperatorError, UsageError, VehicleError
+from app.errors import DepthpilotError, FlightLogError, OperatorError, UsageError, VehicleError
 from app.runtime.realtime import DEFAULT_PRIORITY
 from app.signals import sigterm_as_interrupt, sigterm_cancels, sigterm_ignored
 
@@ -296,12 +296,9 @@ def run_command(args: RunArgs, out: TextIO = sys.stdout) -> int:
         from app.runtime.vehicle import check_connection_url
 
     cfg = load_mission(args.mission)
-    from app.planning.lqr import design
+    from app.planning.lqr import check_design
 
-    try:
-        design(cfg.planner)  # weights the Riccati solver cannot take: refused before anything starts
-    except ConfigError as err:
-        raise ConfigError(err.message, str(args.mission)) from None
+    check_design(cfg.planner, args.mission)
     step_in = planner_placement(args.planner_in)
     if args.world is not None:
         cfg = cfg.model_copy(update={"world": load_world(args.world)})

@@ -21,6 +21,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from enum import Enum
+from pathlib import Path
 
 import control
 import numpy as np
@@ -38,6 +39,7 @@ __all__ = [
     "discretise_zoh",
     "design_law",
     "design",
+    "check_design",
     "state_vector",
 ]
 
@@ -218,6 +220,18 @@ def design(cfg: PlannerConfig, t_s_s: float | None = None) -> LqrDesign:
         goal=design_law(LawMode.GOAL, t_s, lqr.q_diag, lqr.r_goal),
         escape=design_law(LawMode.ESCAPE, t_s, lqr.q_diag, lqr.r_escape),
     )
+
+
+def check_design(cfg: PlannerConfig, path: str | Path) -> None:
+    """:func:`design`'s ConfigError, if any, as the mission file ``path``'s.
+
+    ``depthpilot check`` and ``run`` call it, so that weights the Riccati solver
+    cannot take are refused before anything starts, not when the planner is built.
+    """
+    try:
+        design(cfg)
+    except ConfigError as err:
+        raise ConfigError(err.message, str(path)) from None
 
 
 def state_vector(p_W: NDArray[np.float64], v_W: NDArray[np.float64]) -> NDArray[np.float64]:
